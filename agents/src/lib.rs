@@ -1,0 +1,1 @@
+//! GAINS and the baselines on candle (issue 3).
