@@ -1,0 +1,13 @@
+//! HIL-RM (GAINS paper, appendix "Environment Details in HIL-RM"): four MuJoCo manipulation
+//! tasks on a Franka Panda + Robotiq 2F-85, their operational-space controller, built-in
+//! Markovian experts and rule-based disturbances.
+
+pub mod assets;
+pub mod env;
+pub mod safety;
+pub mod sim;
+pub mod task;
+pub mod tasks;
+
+pub use env::{Env, EnvConfig, RewardMode, StepOutcome};
+pub use task::{TaskId, TaskSpec};

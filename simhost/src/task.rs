@@ -1,0 +1,246 @@
+//! The `Task` abstraction: what differs between the four HIL-RM tasks (scene, reset
+//! randomisation, action → controller target, observation, success, dense reward, expert,
+//! disturbance trigger). Everything else (stepping, rewards, safety, episodes) is `Env`'s.
+
+use std::fmt;
+use std::str::FromStr;
+
+use glam::{DQuat, DVec3};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::safety::SafetyLimits;
+use crate::sim::{PoseTarget, Sim, SimError};
+
+/// Largest action vector of any task (Pick-Cube / Open-Cabinet: p, r, g).
+pub const MAX_ACTION_DIM: usize = 7;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TaskId {
+    PickCube,
+    OpenCabinet,
+    ArrangeBoxes,
+    StraightenRope,
+}
+
+impl TaskId {
+    pub const ALL: [TaskId; 4] = [
+        TaskId::PickCube,
+        TaskId::OpenCabinet,
+        TaskId::ArrangeBoxes,
+        TaskId::StraightenRope,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            TaskId::PickCube => "pick-cube",
+            TaskId::OpenCabinet => "open-cabinet",
+            TaskId::ArrangeBoxes => "arrange-boxes",
+            TaskId::StraightenRope => "straighten-rope",
+        }
+    }
+}
+
+impl fmt::Display for TaskId {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for TaskId {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        TaskId::ALL
+            .into_iter()
+            .find(|t| t.name() == s)
+            .ok_or_else(|| {
+                let names: Vec<_> = TaskId::ALL.iter().map(|t| t.name()).collect();
+                format!("unknown task `{s}` (expected one of: {})", names.join(", "))
+            })
+    }
+}
+
+/// One named block of the observation vector.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub struct ObsField {
+    pub name: &'static str,
+    pub dim: usize,
+    /// Not in the paper's state table: object state a policy needs without cameras.
+    pub privileged: bool,
+}
+
+pub const fn field(name: &'static str, dim: usize) -> ObsField {
+    ObsField {
+        name,
+        dim,
+        privileged: false,
+    }
+}
+
+pub const fn privileged(name: &'static str, dim: usize) -> ObsField {
+    ObsField {
+        name,
+        dim,
+        privileged: true,
+    }
+}
+
+/// Action layout: continuous components in [-1, 1], then at most one discrete component
+/// carried as 0.0 or 1.0 (gripper open/close, or the rope's z down/up).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub struct ActionSpec {
+    pub continuous: &'static [&'static str],
+    pub discrete: Option<&'static str>,
+}
+
+impl ActionSpec {
+    pub fn dim(&self) -> usize {
+        self.continuous.len() + usize::from(self.discrete.is_some())
+    }
+}
+
+/// Everything fixed about a task (paper tables per task).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct TaskSpec {
+    pub id: TaskId,
+    pub episode_len: u32,
+    /// Most intervention segments per episode.
+    pub n_interv: u32,
+    /// Consecutive disturbance steps in robustness evaluation.
+    pub n_noise: u32,
+    pub obs: &'static [ObsField],
+    pub action: ActionSpec,
+    pub safety: SafetyLimits,
+}
+
+impl TaskSpec {
+    pub fn obs_dim(&self) -> usize {
+        self.obs.iter().map(|f| f.dim).sum()
+    }
+
+    /// Size of the paper's (non-privileged) state.
+    pub fn paper_obs_dim(&self) -> usize {
+        self.obs
+            .iter()
+            .filter(|f| !f.privileged)
+            .map(|f| f.dim)
+            .sum()
+    }
+
+    /// Offset of a named observation block.
+    pub fn obs_offset(&self, name: &str) -> Option<usize> {
+        let mut off = 0;
+        for f in self.obs {
+            if f.name == name {
+                return Some(off);
+            }
+            off += f.dim;
+        }
+        None
+    }
+}
+
+/// Outcome of the task's own checks after a control step.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct TaskEval {
+    pub success: bool,
+    /// The appendix's dense expert reward for this step.
+    pub dense_reward: f64,
+}
+
+/// Which disturbance a task uses (appendix "Rule-based External Disturbances").
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DisturbanceKind {
+    /// Gaussian action noise for N_noise steps from a random step (Pick-Cube, Arrange-Boxes).
+    NoiseAtRandomStep,
+    /// After first robot-cabinet contact: noise, or a forced move away from the handle.
+    CabinetContact,
+    /// After first robot-rope contact: motion x2, and in half the episodes inverted z.
+    RopeContact,
+}
+
+pub trait Task: Send {
+    fn spec(&self) -> &TaskSpec;
+
+    /// Places the objects for a new episode; the robot is already at home.
+    fn reset(&mut self, sim: &mut Sim, rng: &mut ChaCha8Rng);
+
+    /// Controller target for a (validated, possibly disturbed) action. Disturbed continuous
+    /// components may exceed 1 (the rope's motion x2).
+    fn command(&self, sim: &Sim, action: &[f32]) -> PoseTarget;
+
+    /// Writes the observation (layout `spec().obs`).
+    fn observe(&self, sim: &Sim, obs: &mut [f32]);
+
+    fn evaluate(&mut self, sim: &Sim) -> TaskEval;
+
+    /// The built-in expert: Markovian, a function of the observation alone, so it can take
+    /// over at any step. `action` has `spec().action.dim()` entries.
+    fn expert(&self, obs: &[f32], action: &mut [f32]);
+
+    fn disturbance(&self) -> DisturbanceKind;
+
+    /// For contact-triggered disturbances: is the robot touching the object now?
+    fn disturbance_contact(&self, _sim: &Sim) -> bool {
+        false
+    }
+
+    /// A unit direction (world frame, xy) that moves the TCP away from the task's contact
+    /// point: the Open-Cabinet forced move. Others return zero.
+    fn away_direction(&self, _sim: &Sim) -> DVec3 {
+        DVec3::ZERO
+    }
+}
+
+/// Metres per unit of positional action per control step.
+pub const POS_STEP: f64 = 0.04;
+/// Radians per unit of rotational action per control step.
+pub const ROT_STEP: f64 = 0.15;
+
+/// Gripper pointing straight down, fingers closing along world y (the home orientation).
+pub fn down_quat() -> DQuat {
+    DQuat::from_rotation_x(std::f64::consts::PI)
+}
+
+/// End-effector delta command: target = current TCP pose + delta, clamped to `bounds`
+/// (a box somewhat larger than the safety workspace, so a policy can still leave the
+/// workspace and be judged for it, but never commands the arm far away).
+pub fn delta_target(
+    sim: &Sim,
+    dpos: DVec3,
+    drot: Option<DVec3>,
+    grip: f64,
+    bounds: &([f64; 3], [f64; 3]),
+) -> PoseTarget {
+    let p = sim.tcp_pos() + dpos * POS_STEP;
+    let pos = p.clamp(DVec3::from_array(bounds.0), DVec3::from_array(bounds.1));
+    let quat = match drot {
+        Some(r) => {
+            let r = r * ROT_STEP;
+            let dq = if r.length() > 1e-12 {
+                DQuat::from_scaled_axis(r)
+            } else {
+                DQuat::IDENTITY
+            };
+            (dq * sim.tcp_quat()).normalize()
+        }
+        None => down_quat(),
+    };
+    PoseTarget { pos, quat, grip }
+}
+
+/// Rotation (world frame, scaled axis) that takes `from` to `to`.
+pub fn rotation_between(from: DQuat, to: DQuat) -> DVec3 {
+    crate::sim::quat_to_axis_angle(to * from.conjugate())
+}
+
+/// Builds the simulation of a task and the task bound to it.
+pub fn build(id: TaskId) -> Result<(Sim, Box<dyn Task>), SimError> {
+    match id {
+        TaskId::PickCube => crate::tasks::pick_cube::build(),
+        TaskId::OpenCabinet => crate::tasks::open_cabinet::build(),
+        TaskId::ArrangeBoxes => crate::tasks::arrange_boxes::build(),
+        TaskId::StraightenRope => crate::tasks::straighten_rope::build(),
+    }
+}
