@@ -244,3 +244,61 @@ pub fn build(id: TaskId) -> Result<(Sim, Box<dyn Task>), SimError> {
         TaskId::StraightenRope => crate::tasks::straighten_rope::build(),
     }
 }
+
+/// Sequential writer of f32 observations from f64 physics.
+pub struct Writer<'a> {
+    out: &'a mut [f32],
+    at: usize,
+}
+
+impl<'a> Writer<'a> {
+    pub fn new(out: &'a mut [f32]) -> Self {
+        Self { out, at: 0 }
+    }
+    pub fn push(&mut self, v: f64) {
+        self.out[self.at] = v as f32;
+        self.at += 1;
+    }
+    pub fn extend<const N: usize>(&mut self, v: [f64; N]) {
+        for x in v {
+            self.push(x);
+        }
+    }
+    /// w, x, y, z (MuJoCo order).
+    pub fn quat(&mut self, q: DQuat) {
+        self.extend([q.w, q.x, q.y, q.z]);
+    }
+}
+
+/// Named access into an observation vector by the task's layout.
+pub struct Reader<'a> {
+    obs: &'a [f32],
+    spec: &'a TaskSpec,
+}
+
+impl<'a> Reader<'a> {
+    pub fn new(obs: &'a [f32], spec: &'a TaskSpec) -> Self {
+        Self { obs, spec }
+    }
+    pub fn slice(&self, name: &str) -> &'a [f32] {
+        let off = self.spec.obs_offset(name).expect("field in task layout");
+        let dim = self
+            .spec
+            .obs
+            .iter()
+            .find(|f| f.name == name)
+            .map_or(0, |f| f.dim);
+        &self.obs[off..off + dim]
+    }
+    pub fn scalar(&self, name: &str) -> f64 {
+        self.slice(name)[0] as f64
+    }
+    pub fn vec3(&self, name: &str) -> DVec3 {
+        let s = self.slice(name);
+        DVec3::new(s[0] as f64, s[1] as f64, s[2] as f64)
+    }
+    pub fn quat(&self, name: &str) -> DQuat {
+        let s = self.slice(name);
+        DQuat::from_xyzw(s[1] as f64, s[2] as f64, s[3] as f64, s[0] as f64).normalize()
+    }
+}

@@ -14,8 +14,8 @@ use rand_chacha::ChaCha8Rng;
 use crate::safety::{SafetyLimits, Workspace};
 use crate::sim::{PoseTarget, Sim, SimError};
 use crate::task::{
-    ActionSpec, DisturbanceKind, ObsField, POS_STEP, ROT_STEP, Task, TaskEval, TaskId, TaskSpec,
-    delta_target, down_quat, field, privileged, rotation_between,
+    ActionSpec, DisturbanceKind, ObsField, POS_STEP, ROT_STEP, Reader, Task, TaskEval, TaskId,
+    TaskSpec, Writer, delta_target, down_quat, field, privileged, rotation_between,
 };
 
 pub const SCENE: &str = r#"<mujoco model="pick-cube">
@@ -185,63 +185,5 @@ impl Task for PickCube {
 
     fn disturbance(&self) -> DisturbanceKind {
         DisturbanceKind::NoiseAtRandomStep
-    }
-}
-
-/// Sequential writer of f32 observations from f64 physics.
-pub(crate) struct Writer<'a> {
-    out: &'a mut [f32],
-    at: usize,
-}
-
-impl<'a> Writer<'a> {
-    pub(crate) fn new(out: &'a mut [f32]) -> Self {
-        Self { out, at: 0 }
-    }
-    pub(crate) fn push(&mut self, v: f64) {
-        self.out[self.at] = v as f32;
-        self.at += 1;
-    }
-    pub(crate) fn extend<const N: usize>(&mut self, v: [f64; N]) {
-        for x in v {
-            self.push(x);
-        }
-    }
-    /// w, x, y, z (MuJoCo order).
-    pub(crate) fn quat(&mut self, q: DQuat) {
-        self.extend([q.w, q.x, q.y, q.z]);
-    }
-}
-
-/// Named access into an observation vector by the task's layout.
-pub(crate) struct Reader<'a> {
-    obs: &'a [f32],
-    spec: &'a TaskSpec,
-}
-
-impl<'a> Reader<'a> {
-    pub(crate) fn new(obs: &'a [f32], spec: &'a TaskSpec) -> Self {
-        Self { obs, spec }
-    }
-    pub(crate) fn slice(&self, name: &str) -> &'a [f32] {
-        let off = self.spec.obs_offset(name).expect("field in task layout");
-        let dim = self
-            .spec
-            .obs
-            .iter()
-            .find(|f| f.name == name)
-            .map_or(0, |f| f.dim);
-        &self.obs[off..off + dim]
-    }
-    pub(crate) fn scalar(&self, name: &str) -> f64 {
-        self.slice(name)[0] as f64
-    }
-    pub(crate) fn vec3(&self, name: &str) -> DVec3 {
-        let s = self.slice(name);
-        DVec3::new(s[0] as f64, s[1] as f64, s[2] as f64)
-    }
-    pub(crate) fn quat(&self, name: &str) -> DQuat {
-        let s = self.slice(name);
-        DQuat::from_xyzw(s[1] as f64, s[2] as f64, s[3] as f64, s[0] as f64).normalize()
     }
 }
