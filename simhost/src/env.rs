@@ -207,7 +207,7 @@ impl Env {
         if self.cfg.disturb {
             let len = self.spec.episode_len;
             // Early enough that the task is still in progress and recovery is needed.
-            self.disturbance.start = self.rng.random_range(2..=(len / 3).max(3));
+            self.disturbance.start = self.rng.random_range(2..=(len / 5).max(3));
             self.disturbance.alternate = self.rng.random_bool(0.5);
         }
         self.task.observe(&self.sim, &mut self.obs);

@@ -11,3 +11,5 @@ pub mod tasks;
 
 pub use env::{Env, EnvConfig, RewardMode, StepOutcome};
 pub use task::{TaskId, TaskSpec};
+pub mod bench;
+pub mod expert;

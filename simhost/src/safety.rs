@@ -48,9 +48,9 @@ impl SafetyFacts {
             self.collision_pair = [-1, -1];
             return;
         }
-        for i in 0..3 {
-            self.tcp_min[i] = self.tcp_min[i].min(p[i]);
-            self.tcp_max[i] = self.tcp_max[i].max(p[i]);
+        for (i, v) in p.into_iter().enumerate() {
+            self.tcp_min[i] = self.tcp_min[i].min(v);
+            self.tcp_max[i] = self.tcp_max[i].max(v);
         }
     }
 }

@@ -205,6 +205,15 @@ impl Sim {
         self.forward();
     }
 
+    /// Sets arm joint positions and velocities (constructed states), then runs forward.
+    pub fn set_arm(&mut self, q: [f64; 7], qd: [f64; 7]) {
+        for i in 0..7 {
+            self.data.qpos_mut()[self.arm_qpos[i]] = q[i];
+            self.data.qvel_mut()[self.arm_dof[i]] = qd[i];
+        }
+        self.forward();
+    }
+
     /// Full forward pass (after editing qpos/qvel directly).
     pub fn forward(&mut self) {
         let (m, d) = (self.m(), self.d());
@@ -350,6 +359,23 @@ impl Sim {
         self.accumulate_position_facts(facts);
     }
 
+    /// Everything integration depends on (qpos, qvel, act, ctrl, warm start, ...).
+    pub fn save_state(&self, out: &mut Vec<f64>) {
+        let sig = ffi::mjtState::mjSTATE_INTEGRATION as i32;
+        let m = self.m();
+        let n = unsafe { ffi::mj_stateSize(m, sig) } as usize;
+        out.resize(n, 0.0);
+        unsafe { ffi::mj_getState(m, self.data.ffi(), out.as_mut_ptr(), sig) };
+    }
+
+    /// Restores a state from `save_state` of this same model.
+    pub fn load_state(&mut self, state: &[f64]) {
+        let sig = ffi::mjtState::mjSTATE_INTEGRATION as i32;
+        let (m, d) = (self.m(), self.d());
+        assert_eq!(state.len(), unsafe { ffi::mj_stateSize(m, sig) } as usize);
+        unsafe { ffi::mj_setState(m, d, state.as_ptr(), sig) };
+    }
+
     /// Physics alone for the same number of substeps (benchmark baseline).
     pub fn physics_only_step(&mut self, substeps: usize) {
         for _ in 0..substeps {
@@ -432,30 +458,37 @@ impl Sim {
             acc[i + 3] = -g.kp_ori * ori_err[i] - kd_ori * twist[i + 3];
         }
 
-        let m_inv = mass
-            .cholesky()
-            .map(|c| c.inverse())
-            .unwrap_or_else(|| mass.try_inverse().unwrap_or(Mat7::identity()));
-        let mx_inv: Mat6 = jac * m_inv * jac.transpose();
-        let mx = if mx_inv.determinant().abs() >= 1e-2 {
-            mx_inv.try_inverse().unwrap_or(Mat6::zeros())
-        } else {
-            mx_inv.pseudo_inverse(1e-2).unwrap_or(Mat6::zeros())
+        // X = M^-1 J^T by Cholesky solves (M is SPD); no explicit 7x7 inverse.
+        let Some(m_chol) = mass.cholesky() else {
+            return (self.arm_bias(), twist.fixed_rows::<3>(0).norm());
         };
-        let mut tau = jac.transpose() * (mx * acc);
+        let x_mat = m_chol.solve(&jac.transpose()); // 7x6
+        let mx_inv: Mat6 = jac * x_mat;
+        // gym-hil: inverse when |det| >= 1e-2, else pseudo-inverse with rcond 1e-2.
+        let mx = match mx_inv.cholesky() {
+            Some(c) if c.l_dirty().diagonal().product().powi(2) >= 1e-2 => c.inverse(),
+            _ => mx_inv.pseudo_inverse(1e-2).unwrap_or(Mat6::zeros()),
+        };
+        let f = mx * acc; // task-space force
+        let mut tau = jac.transpose() * f;
 
+        // Null-space torque (I - J^T Jbar^T) ddq with Jbar = M^-1 J^T Mx.
         let home = Vec7::from(PANDA_HOME);
         let ddq = -g.kp_null * (q - home) - kd_null * dq;
-        let j_null = m_inv * jac.transpose() * mx; // 7x6, dynamically consistent inverse
-        tau += (Mat7::identity() - jac.transpose() * j_null.transpose()) * ddq;
+        let jbar_t_ddq = mx * (x_mat.transpose() * ddq);
+        tau += ddq - jac.transpose() * jbar_t_ddq;
 
         let bias = self.data.qfrc_bias();
         let mut out = [0.0; 7];
         for i in 0..7 {
             out[i] = tau[i] + bias[self.arm_dof[i]];
         }
-        let speed = (twist[0] * twist[0] + twist[1] * twist[1] + twist[2] * twist[2]).sqrt();
-        (out, speed)
+        (out, twist.fixed_rows::<3>(0).norm())
+    }
+
+    fn arm_bias(&self) -> [f64; 7] {
+        let bias = self.data.qfrc_bias();
+        self.arm_dof.map(|d| bias[d])
     }
 }
 

@@ -1,0 +1,56 @@
+//! Running the built-in experts over many episodes (`gains expert`).
+
+use serde::Serialize;
+
+use crate::env::{Env, EnvConfig};
+use crate::sim::SimError;
+
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct ExpertReport {
+    pub task: String,
+    pub episodes: u32,
+    pub seed: u64,
+    pub disturb: bool,
+    pub success_rate: f64,
+    pub mean_episode_len: f64,
+    /// Episodes that ended in a safety violation.
+    pub violations: u32,
+    /// Episodes in which the disturbance fired.
+    pub disturbed_episodes: u32,
+}
+
+/// Runs the task's expert for `episodes` episodes from `cfg` and tallies the outcomes.
+pub fn run_expert(cfg: EnvConfig, episodes: u32) -> Result<ExpertReport, SimError> {
+    let mut env = Env::new(cfg)?;
+    let mut action = vec![0.0f32; env.spec().action.dim()];
+    let (mut successes, mut violations, mut disturbed_eps, mut steps) = (0u32, 0u32, 0u32, 0u64);
+    for _ in 0..episodes {
+        env.reset();
+        let mut disturbed = false;
+        loop {
+            env.expert_action(&mut action);
+            let out = env
+                .step(&action)
+                .expect("the expert's action is always inside the action space");
+            disturbed |= out.disturbed;
+            if out.terminated || out.truncated {
+                steps += out.step as u64;
+                successes += u32::from(out.success);
+                violations += u32::from(out.violation.is_some());
+                break;
+            }
+        }
+        disturbed_eps += u32::from(disturbed);
+    }
+    let n = episodes.max(1) as f64;
+    Ok(ExpertReport {
+        task: cfg.task.name().into(),
+        episodes,
+        seed: cfg.seed,
+        disturb: cfg.disturb,
+        success_rate: successes as f64 / n,
+        mean_episode_len: steps as f64 / n,
+        violations,
+        disturbed_episodes: disturbed_eps,
+    })
+}

@@ -1,0 +1,119 @@
+//! The command line end to end: real binary, real physics.
+
+use std::process::Command;
+
+fn gains() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_gains"))
+}
+
+fn last_json_line(stdout: &[u8]) -> serde_json::Value {
+    let text = String::from_utf8_lossy(stdout);
+    let line = text.lines().last().expect("some output");
+    serde_json::from_str(line).unwrap_or_else(|e| panic!("last line is not JSON ({e}): {line}"))
+}
+
+#[test]
+fn expert_json_reports_the_documented_keys() {
+    let out = gains()
+        .args([
+            "expert",
+            "--task",
+            "pick-cube",
+            "--episodes",
+            "3",
+            "--seed",
+            "5",
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v = last_json_line(&out.stdout);
+    assert_eq!(v["task"], "pick-cube");
+    assert_eq!(v["episodes"], 3);
+    for k in ["success_rate", "mean_episode_len", "violations"] {
+        assert!(v[k].is_number(), "{k} missing in {v}");
+    }
+    assert!(v["mean_episode_len"].as_f64().unwrap() > 1.0);
+}
+
+#[test]
+fn bench_sim_json_has_rates_and_ratio() {
+    let out = gains()
+        .args([
+            "bench",
+            "sim",
+            "--task",
+            "pick-cube",
+            "--steps",
+            "20",
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v = last_json_line(&out.stdout);
+    assert_eq!(v["task"], "pick-cube");
+    let c = v["control_steps_per_s"].as_f64().unwrap();
+    let p = v["physics_only_steps_per_s"].as_f64().unwrap();
+    let r = v["ratio"].as_f64().unwrap();
+    assert!(c > 0.0 && p > 0.0);
+    assert!((r - c / p).abs() < 1e-9 * r.max(1.0));
+}
+
+#[test]
+fn unknown_task_is_a_clear_error() {
+    let out = gains()
+        .args(["expert", "--task", "fold-laundry"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("unknown task `fold-laundry`") && err.contains("pick-cube"),
+        "{err}"
+    );
+}
+
+#[test]
+fn missing_assets_are_a_clear_error() {
+    let empty = std::env::temp_dir().join(format!("gains-empty-deps-{}", std::process::id()));
+    std::fs::create_dir_all(&empty).unwrap();
+    let out = gains()
+        .args(["expert", "--episodes", "1"])
+        .env("GAINS_DEPS_DIR", &empty)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("scripts/setup") && err.contains("panda.xml"),
+        "{err}"
+    );
+}
+
+#[test]
+fn wrapper_refuses_a_deps_folder_without_the_library() {
+    let empty = std::env::temp_dir().join(format!("gains-empty-lib-{}", std::process::id()));
+    std::fs::create_dir_all(&empty).unwrap();
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../scripts/gains");
+    let out = Command::new("bash")
+        .args([script, "expert"])
+        .env("GAINS_DEPS_DIR", &empty)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("libmujoco.so.3.17.0") && err.contains("scripts/setup"),
+        "{err}"
+    );
+}
