@@ -1,4 +1,63 @@
-//! GAINS and the baselines on candle (issue 3).
+//! GAINS and the baselines on candle (issue 3): networks, fused ops, losses, targets,
+//! memory-mapped replay buffers, action selection, checkpoints and the learner benchmark.
+//!
+//! A trainer (in-process or the learner/actor processes) uses it like this:
+//!
+//! ```no_run
+//! use agents::{Agent, AgentConfig, Batch, Mode, ReplayBuffers, Transition};
+//! # fn main() -> Result<(), agents::Error> {
+//! let cfg = AgentConfig::default();
+//! let mut agent = Agent::new(&cfg)?;
+//! let mut buffers = ReplayBuffers::open(std::path::Path::new("runs/demo/buffers"), &cfg)?;
+//! let obs = vec![0.0f32; cfg.obs_dim];
+//! let d = agent.act(&obs, Mode::Explore)?; // pessimistic exploration
+//! buffers.push(&Transition {
+//!     obs: &obs, action: &d.action, gripper: d.gripper.unwrap_or(0), reward: 0.0,
+//!     done: false, next_obs: &obs, flags: 0,
+//! })?;
+//! let mut batch = Batch::default();
+//! let mut rng = rand::rng();
+//! buffers.sample(&mut rng, cfg.batch_size, &mut batch)?;
+//! let stats = agent.update(&batch)?;
+//! agent.save(std::path::Path::new("runs/demo/checkpoints/latest.safetensors"))?;
+//! # let _ = stats; Ok(()) }
+//! ```
 
+pub mod baselines;
+pub mod bench;
+pub mod buffer;
+pub mod checkpoint;
+pub mod config;
+pub mod gains;
+pub mod nn;
 pub mod ops;
 pub mod simd;
+#[cfg(test)]
+mod tests;
+
+use std::path::PathBuf;
+
+pub use buffer::{Batch, ReplayBuffers, Transition, flags};
+pub use config::{AgentConfig, Method};
+pub use gains::{Agent, Counters, Decision, Mode, Policy, PolicyWeights, UpdateStats};
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("tensor op: {0}")]
+    Candle(#[from] candle_core::Error),
+    #[error("config: {0}")]
+    Config(String),
+    #[error("bad input: {0}")]
+    Input(String),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("replay buffer {path}: {msg}")]
+    Buffer { path: PathBuf, msg: String },
+    #[error("checkpoint {path} refused: {msg}")]
+    Checkpoint { path: PathBuf, msg: String },
+    #[error("no gradient reached parameter `{0}`")]
+    MissingGradient(String),
+}

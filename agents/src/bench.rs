@@ -1,0 +1,177 @@
+//! The learner benchmark behind `gains bench learner --json`: one full GAINS update (critic,
+//! gripper critic, actor, temperature, Polyak) at batch 256 and one action decision (N = 16
+//! candidates, both critics, lower-tail score, gripper argmax), with exactly the shapes and
+//! work of `shared/peers/torch_gains_update.py` (obs 18, act 6, gripper 2, hidden 256, M = 2,
+//! K = 25, drop 2 per critic, kappa 10, tau_th 0.5), timed the same way (median over
+//! `iters` after `warmup`; decisions: 2200, the first 200 dropped). Threads follow
+//! `RAYON_NUM_THREADS` (candle's and gemm's pool).
+
+use std::path::Path;
+use std::time::Instant;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use crate::nn::normal_fill;
+use crate::{Agent, AgentConfig, Batch, Error, Mode, ReplayBuffers, Transition};
+
+#[derive(Debug, Clone)]
+pub struct BenchOptions {
+    pub iters: usize,
+    pub warmup: usize,
+    pub decisions: usize,
+    pub decision_warmup: usize,
+    /// Transitions written to each buffer before measuring RSS (0 skips the RSS part).
+    pub rss_transitions: usize,
+}
+
+impl Default for BenchOptions {
+    fn default() -> Self {
+        Self {
+            iters: 200,
+            warmup: 20,
+            decisions: 2200,
+            decision_warmup: 200,
+            rss_transitions: 100_000,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchReport {
+    #[serde(rename = "impl")]
+    pub implementation: String,
+    pub threads: usize,
+    pub updates_per_s: f64,
+    pub update_ms_p50: f64,
+    pub update_ms_p99: f64,
+    pub decision_us_p50: f64,
+    pub decision_us_p99: f64,
+    /// Learner RSS after filling both buffers with `transitions_per_buffer` and updating.
+    pub rss_mib: Option<f64>,
+    pub transitions_per_buffer: usize,
+}
+
+/// The peer's configuration: the paper's defaults (which the peer uses) at Pick-Cube shapes.
+pub fn peer_config() -> AgentConfig {
+    AgentConfig::default()
+}
+
+fn percentiles(mut xs: Vec<f64>) -> (f64, f64) {
+    xs.sort_by(f64::total_cmp);
+    let n = xs.len();
+    (xs[n / 2], xs[(n * 99 / 100).min(n - 1)])
+}
+
+/// The peer's fixed random batch: s, s2 ~ N(0, 1), a ~ U(-1, 1), g ~ U{0, 1}, r ~ N(0, 1),
+/// done = 0.
+pub fn peer_batch(cfg: &AgentConfig, rng: &mut ChaCha8Rng) -> Batch {
+    let b = cfg.batch_size;
+    let mut batch = Batch {
+        obs: vec![0.0; b * cfg.obs_dim],
+        next_obs: vec![0.0; b * cfg.obs_dim],
+        reward: vec![0.0; b],
+        ..Default::default()
+    };
+    normal_fill(rng, &mut batch.obs);
+    normal_fill(rng, &mut batch.next_obs);
+    normal_fill(rng, &mut batch.reward);
+    batch.act = (0..b * cfg.act_dim)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    batch.gripper = (0..b)
+        .map(|_| rng.random_range(0..cfg.gripper_actions as u32))
+        .collect();
+    batch.done = vec![0.0; b];
+    batch.flags = vec![0; b];
+    batch
+}
+
+fn rss_mib() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmRSS:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+/// Runs the benchmark; `run_dir` holds the buffers of the RSS part (removed afterwards).
+pub fn run_learner_bench(opts: &BenchOptions, run_dir: &Path) -> Result<BenchReport, Error> {
+    let cfg = AgentConfig {
+        online_capacity: opts.rss_transitions.max(1),
+        intervention_capacity: opts.rss_transitions.max(1),
+        ..peer_config()
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut agent = Agent::new(&cfg)?;
+    let batch = peer_batch(&cfg, &mut rng);
+
+    let mut times = Vec::with_capacity(opts.iters);
+    for i in 0..opts.iters + opts.warmup {
+        let t = Instant::now();
+        agent.update(&batch)?;
+        let dt = t.elapsed().as_secs_f64();
+        if i >= opts.warmup {
+            times.push(dt);
+        }
+    }
+    let (upd_med, upd_p99) = percentiles(times);
+
+    let mut policy = agent.policy()?;
+    let mut obs = vec![0.0f32; cfg.obs_dim];
+    normal_fill(&mut rng, &mut obs);
+    let mut dec = Vec::with_capacity(opts.decisions);
+    for _ in 0..opts.decisions {
+        let t = Instant::now();
+        let d = policy.act(&obs, Mode::Explore)?;
+        dec.push(t.elapsed().as_secs_f64());
+        std::hint::black_box(d);
+    }
+    let (dec_med, dec_p99) = percentiles(dec[opts.decision_warmup.min(dec.len() - 1)..].to_vec());
+
+    let rss = if opts.rss_transitions > 0 {
+        let dir = run_dir.join("bench-buffers");
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut bufs = ReplayBuffers::open(&dir, &cfg)?;
+        let mut o = vec![0.0f32; cfg.obs_dim];
+        let mut o2 = vec![0.0f32; cfg.obs_dim];
+        let a = vec![0.1f32; cfg.act_dim];
+        for i in 0..opts.rss_transitions {
+            normal_fill(&mut rng, &mut o);
+            normal_fill(&mut rng, &mut o2);
+            let t = Transition {
+                obs: &o,
+                action: &a,
+                gripper: (i % 2) as u32,
+                reward: 0.0,
+                done: false,
+                next_obs: &o2,
+                flags: crate::flags::INTERVENTION,
+            };
+            bufs.push(&t)?; // goes to both buffers
+        }
+        let mut b = Batch::default();
+        for _ in 0..20 {
+            bufs.sample(&mut rng, cfg.batch_size, &mut b)?;
+            agent.update(&b)?;
+        }
+        let r = rss_mib();
+        drop(bufs);
+        let _ = std::fs::remove_dir_all(&dir);
+        r
+    } else {
+        None
+    };
+
+    Ok(BenchReport {
+        implementation: "agents (candle 0.11.1, fused ops)".into(),
+        threads: candle_core::utils::get_num_threads(),
+        updates_per_s: 1.0 / upd_med,
+        update_ms_p50: upd_med * 1e3,
+        update_ms_p99: upd_p99 * 1e3,
+        decision_us_p50: dec_med * 1e6,
+        decision_us_p99: dec_p99 * 1e6,
+        rss_mib: rss,
+        transitions_per_buffer: opts.rss_transitions,
+    })
+}

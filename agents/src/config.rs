@@ -1,0 +1,334 @@
+//! Agent configuration. Every number of the paper's hyper-parameter table ("Key
+//! Hyperparameters of GAINS") is a default here; the TOML form is the `[agent]` table of a
+//! run's `config.toml`.
+
+use serde::{Deserialize, Serialize};
+
+use crate::Error;
+
+/// Which learner runs. GAINS is the paper's method; the others are the baselines of its
+/// "Baselines Implementation" appendix, one file each under `baselines/`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    #[default]
+    Gains,
+    HilSerl,
+    Rlif,
+    Awac,
+    Sirius,
+    Ibrl,
+}
+
+impl Method {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Method::Gains => "gains",
+            Method::HilSerl => "hil-serl",
+            Method::Rlif => "rlif",
+            Method::Awac => "awac",
+            Method::Sirius => "sirius",
+            Method::Ibrl => "ibrl",
+        }
+    }
+}
+
+/// GAINS ablations of the paper's "Ablation Studies" (all `true` = full GAINS).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Ablation {
+    /// `false`: execute a single sample of pi instead of the best of N candidates.
+    pub pessimistic_exploration: bool,
+    /// `false`: scalar critics (one output each, clipped double-Q target, squared loss).
+    pub distributional: bool,
+    /// `false`: Huber threshold kappa = 1 instead of kappa = R (the success reward).
+    pub reward_scaled_huber: bool,
+}
+
+impl Default for Ablation {
+    fn default() -> Self {
+        Self {
+            pessimistic_exploration: true,
+            distributional: true,
+            reward_scaled_huber: true,
+        }
+    }
+}
+
+/// RLIF reward variants (appendix "Baselines Implementation").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum RlifVariant {
+    /// As published: the only reward is -1 on the transition before an intervention.
+    Original,
+    /// The paper's fair variant: also keeps the success reward and the safety penalty.
+    #[default]
+    Fair,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RlifConfig {
+    pub variant: RlifVariant,
+}
+
+impl Default for RlifConfig {
+    fn default() -> Self {
+        Self {
+            variant: RlifVariant::Fair,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AwacConfig {
+    /// Temperature beta of the advantage weight exp(A / beta).
+    pub beta: f32,
+    /// Upper clip of exp(A / beta), as in common AWAC implementations.
+    pub max_weight: f32,
+}
+
+impl Default for AwacConfig {
+    fn default() -> Self {
+        Self {
+            beta: 1.0,
+            max_weight: 100.0,
+        }
+    }
+}
+
+/// Sirius sample weights per label (Liu et al., RSS 2023, "intervention-based reweighting").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SiriusConfig {
+    pub weight_demo: f32,
+    pub weight_rollout: f32,
+    pub weight_intervention: f32,
+    pub weight_pre_intervention: f32,
+    /// Steps before an intervention labelled "pre-intervention".
+    pub pre_intervention_steps: usize,
+}
+
+impl Default for SiriusConfig {
+    fn default() -> Self {
+        Self {
+            weight_demo: 1.0,
+            weight_rollout: 1.0,
+            weight_intervention: 2.0,
+            weight_pre_intervention: 0.0,
+            pre_intervention_steps: 15,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct IbrlConfig {
+    /// Gradient steps of behaviour cloning on the intervention buffer before RL starts.
+    pub bc_pretrain_steps: usize,
+}
+
+impl Default for IbrlConfig {
+    fn default() -> Self {
+        Self {
+            bc_pretrain_steps: 2000,
+        }
+    }
+}
+
+/// Everything the learner and the actor's policy need. Dimensions default to Pick-Cube in
+/// state mode (observation 18, end-effector action 6, binary gripper).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AgentConfig {
+    pub method: Method,
+    pub seed: u64,
+    pub obs_dim: usize,
+    /// Continuous action dimensions (end-effector pose increment).
+    pub act_dim: usize,
+    /// Discrete actions of the Double-DQN critic (gripper, or the rope's vertical z);
+    /// 0 disables it.
+    pub gripper_actions: usize,
+    pub hidden: usize,
+    pub batch_size: usize,
+    /// Critic number M.
+    pub critics: usize,
+    /// Quantile bins K.
+    pub quantiles: usize,
+    /// Truncated Q drop dim: atoms dropped per critic (d = this * M in the paper's notation).
+    pub drop_per_critic: usize,
+    /// Success reward R; the Huber threshold kappa equals it unless ablated.
+    pub success_reward: f32,
+    /// Pessimistic exploration threshold tau_th (0.5 Pick-Cube / Straighten-Rope,
+    /// 0.7 Arrange-Boxes / Open-Cabinet).
+    pub tau_th: f32,
+    /// Candidate actions N sampled for pessimistic exploration.
+    pub candidates: usize,
+    pub learning_rate: f32,
+    /// Discount factor gamma.
+    pub gamma: f32,
+    /// Polyak rate of the target networks.
+    pub polyak_tau: f32,
+    pub init_temperature: f32,
+    /// Target entropy; `None` = -act_dim / 2 (as the PyTorch peer).
+    pub target_entropy: Option<f32>,
+    /// Penalty on the discrete critic's reward when the gripper state changes.
+    pub gripper_change_penalty: f32,
+    pub online_capacity: usize,
+    pub intervention_capacity: usize,
+    /// Fraction of each batch drawn from the intervention buffer (HIL-SERL's 50/50).
+    pub intervention_fraction: f32,
+    pub ablation: Ablation,
+    pub rlif: RlifConfig,
+    pub awac: AwacConfig,
+    pub sirius: SiriusConfig,
+    pub ibrl: IbrlConfig,
+}
+
+impl Default for AgentConfig {
+    fn default() -> Self {
+        Self {
+            method: Method::Gains,
+            seed: 0,
+            obs_dim: 18,
+            act_dim: 6,
+            gripper_actions: 2,
+            hidden: 256,
+            batch_size: 256,
+            critics: 2,
+            quantiles: 25,
+            drop_per_critic: 2,
+            success_reward: 10.0,
+            tau_th: 0.5,
+            candidates: 16,
+            learning_rate: 3e-4,
+            gamma: 0.97,
+            polyak_tau: 0.005,
+            init_temperature: 1.0,
+            target_entropy: None,
+            gripper_change_penalty: 0.05,
+            online_capacity: 1_000_000,
+            intervention_capacity: 1_000_000,
+            intervention_fraction: 0.5,
+            ablation: Ablation::default(),
+            rlif: RlifConfig::default(),
+            awac: AwacConfig::default(),
+            sirius: SiriusConfig::default(),
+            ibrl: IbrlConfig::default(),
+        }
+    }
+}
+
+impl AgentConfig {
+    pub fn from_toml_str(s: &str) -> Result<Self, Error> {
+        let cfg: Self = toml::from_str(s).map_err(|e| Error::Config(e.to_string()))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn to_toml_string(&self) -> Result<String, Error> {
+        toml::to_string(self).map_err(|e| Error::Config(e.to_string()))
+    }
+
+    /// Atoms per critic actually used: K, or 1 for scalar critics.
+    pub fn atoms(&self) -> usize {
+        if self.distributional() {
+            self.quantiles
+        } else {
+            1
+        }
+    }
+
+    /// Whether the critics are quantile critics (GAINS unless ablated; baselines are scalar).
+    pub fn distributional(&self) -> bool {
+        self.method == Method::Gains && self.ablation.distributional
+    }
+
+    /// Huber threshold kappa (= R, or 1 under the "kappa = 1" ablation).
+    pub fn kappa(&self) -> f32 {
+        if self.ablation.reward_scaled_huber {
+            self.success_reward
+        } else {
+            1.0
+        }
+    }
+
+    /// Target atoms kept after truncation: M*K - d.
+    pub fn kept_atoms(&self) -> usize {
+        self.critics * self.atoms() - self.drop_per_critic * self.critics
+    }
+
+    pub fn target_entropy(&self) -> f32 {
+        self.target_entropy.unwrap_or(-(self.act_dim as f32) / 2.0)
+    }
+
+    pub fn validate(&self) -> Result<(), Error> {
+        let bad = |m: &str| Err(Error::Config(m.to_string()));
+        if self.obs_dim == 0 || self.act_dim == 0 || self.hidden == 0 || self.batch_size == 0 {
+            return bad("obs_dim, act_dim, hidden and batch_size must be positive");
+        }
+        if self.critics == 0 || self.quantiles == 0 || self.candidates == 0 {
+            return bad("critics, quantiles and candidates must be positive");
+        }
+        if self.distributional() && self.drop_per_critic >= self.quantiles {
+            return bad("drop_per_critic must be below quantiles");
+        }
+        if !(0.0..=1.0).contains(&self.tau_th) || !(0.0..=1.0).contains(&self.intervention_fraction)
+        {
+            return bad("tau_th and intervention_fraction must lie in [0, 1]");
+        }
+        if self.gripper_actions == 1 {
+            return bad("gripper_actions must be 0 (none) or at least 2");
+        }
+        if self.online_capacity == 0 || self.intervention_capacity == 0 {
+            return bad("buffer capacities must be positive");
+        }
+        Ok(())
+    }
+
+    /// Number of atoms with tau_j <= tau_th, tau_j = (j - 0.5) / K (at least one).
+    pub fn lower_tail_atoms(&self) -> usize {
+        let k = self.atoms();
+        let n = (0..k)
+            .filter(|&j| (j as f32 + 0.5) / k as f32 <= self.tau_th + 1e-6)
+            .count();
+        n.max(1)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_paper_table() {
+        let c = AgentConfig::default();
+        assert_eq!((c.drop_per_critic, c.critics, c.quantiles), (2, 2, 25));
+        assert_eq!(
+            (c.kappa(), c.tau_th, c.learning_rate, c.gamma),
+            (10.0, 0.5, 3e-4, 0.97)
+        );
+        assert_eq!(c.kept_atoms(), 46);
+        // tau_j = (j - 0.5)/25 <= 0.5 for j = 1..13 (tau_13 = 0.5 exactly, as in the peer).
+        assert_eq!(c.lower_tail_atoms(), 13);
+    }
+
+    #[test]
+    fn toml_round_trip_and_partial_files() {
+        let c = AgentConfig::default();
+        let s = c.to_toml_string().unwrap();
+        assert_eq!(AgentConfig::from_toml_str(&s).unwrap(), c);
+        let p = AgentConfig::from_toml_str(
+            "method = \"rlif\"\ntau_th = 0.7\n[ablation]\nreward_scaled_huber = false\n[rlif]\nvariant = \"original\"\n",
+        )
+        .unwrap();
+        assert_eq!(p.method, Method::Rlif);
+        assert_eq!(p.rlif.variant, RlifVariant::Original);
+        assert_eq!(p.kappa(), 1.0);
+        assert_eq!(p.tau_th, 0.7);
+        assert!(!p.distributional(), "baselines use scalar critics");
+        assert!(AgentConfig::from_toml_str("quantiles = 0").is_err());
+        assert!(AgentConfig::from_toml_str("no_such_key = 1").is_err());
+    }
+}

@@ -1,0 +1,962 @@
+//! GAINS (Zhang et al., "GAINS: Leveraging Inconsistent Human Intervention Signals in
+//! Reinforcement Learning"), read top to bottom beside the paper's Preliminary and Method
+//! sections, plus the learner machinery the baselines in `baselines/` reuse.
+//!
+//! One [`Agent::update`]:
+//! 1. critic step: TQC target (sort the M*K target atoms, drop the largest d, Eq. tqc_Q),
+//!    reward-scaled quantile Huber loss (Eq. critic_loss with kappa = R);
+//! 2. discrete (gripper) critic step: Double DQN (Eq. ddqn_q_loss);
+//! 3. actor step: `alpha log pi - Q_min` (Eq. actor loss), `Q^m` = mean of its K atoms;
+//! 4. temperature step (SAC's automatic entropy tuning);
+//! 5. Polyak update of both target networks.
+//!
+//! Decisions (pessimistic exploration, Eq. of the same name) run on a [`Policy`], the
+//! inference copy the learner publishes to the actor.
+
+use candle_core::{Device, Tensor, Var, backprop::GradStore};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::Error;
+use crate::baselines::{awac, hil_serl, ibrl, rlif, sirius};
+use crate::buffer::{Batch, flags};
+use crate::config::{AgentConfig, Method};
+use crate::nn::{Mlp, MlpWeights, Scratch, normal_fill};
+use crate::ops::{self, AdamCoeffs, Moments};
+
+pub(crate) const ADAM_BETA1: f32 = 0.9;
+pub(crate) const ADAM_BETA2: f32 = 0.999;
+pub(crate) const ADAM_EPS: f32 = 1e-8;
+
+/// Trainable parameters with their Adam state (one `torch.optim.Adam` of the peer).
+#[derive(Debug)]
+pub(crate) struct ParamGroup {
+    pub(crate) names: Vec<String>,
+    pub(crate) vars: Vec<Var>,
+    pub(crate) moments: Vec<Moments>,
+    /// Adam step count t.
+    pub(crate) t: u64,
+}
+
+impl ParamGroup {
+    pub(crate) fn new(nets: &[&Mlp]) -> Self {
+        let (mut names, mut vars, mut moments) = (vec![], vec![], vec![]);
+        for net in nets {
+            for (n, v) in net.vars() {
+                moments.push(Moments::zeros(v.elem_count()));
+                names.push(n);
+                vars.push(v.clone());
+            }
+        }
+        Self {
+            names,
+            vars,
+            moments,
+            t: 0,
+        }
+    }
+
+    /// One Adam step on every parameter; a parameter the loss did not reach is an error.
+    pub(crate) fn step(&mut self, grads: &GradStore, lr: f32) -> Result<(), Error> {
+        self.t += 1;
+        let t = self.t as i32;
+        let c = AdamCoeffs {
+            lr,
+            beta1: ADAM_BETA1,
+            beta2: ADAM_BETA2,
+            eps: ADAM_EPS,
+            bc1: 1.0 - ADAM_BETA1.powi(t),
+            bc2: 1.0 - ADAM_BETA2.powi(t),
+        };
+        for ((v, m), n) in self.vars.iter().zip(&mut self.moments).zip(&self.names) {
+            let g = grads
+                .get(v.as_tensor())
+                .ok_or_else(|| Error::MissingGradient(n.clone()))?;
+            ops::adam_step(v.as_tensor(), g, m, c)?;
+        }
+        Ok(())
+    }
+
+    /// L2 norm of each parameter's gradient in `grads` (0 when absent).
+    pub(crate) fn grad_norms(&self, grads: &GradStore) -> Result<Vec<(String, f32)>, Error> {
+        let mut out = vec![];
+        for (v, n) in self.vars.iter().zip(&self.names) {
+            let norm = match grads.get(v.as_tensor()) {
+                Some(g) => g.sqr()?.sum_all()?.to_scalar::<f32>()?.sqrt(),
+                None => 0.0,
+            };
+            out.push((n.clone(), norm));
+        }
+        Ok(out)
+    }
+}
+
+/// All networks of a learner. Which exist depends on the method (Sirius has no critics,
+/// IBRL adds a behaviour-cloned policy `bc`).
+#[derive(Debug)]
+pub struct Nets {
+    pub actor: Mlp,
+    pub critics: Vec<Mlp>,
+    pub critics_t: Vec<Mlp>,
+    pub grip: Option<Mlp>,
+    pub grip_t: Option<Mlp>,
+    pub bc: Option<Mlp>,
+}
+
+/// Counters a resumed run continues from.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Counters {
+    pub updates: u64,
+    pub bc_updates: u64,
+    /// Environment steps, advanced by the trainer/learner through [`Agent::count_env_steps`].
+    pub env_steps: u64,
+}
+
+/// Losses and diagnostics of one update.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct UpdateStats {
+    pub critic_loss: f32,
+    pub gripper_loss: f32,
+    pub actor_loss: f32,
+    pub alpha: f32,
+    pub log_pi: f32,
+}
+
+/// Batch fields as tensors plus the method's rewards.
+pub(crate) struct BatchTensors {
+    pub(crate) b: usize,
+    pub(crate) s: Tensor,
+    pub(crate) a: Tensor,
+    pub(crate) s2: Tensor,
+    /// Reward of the continuous critics, by the method's reward rule.
+    pub(crate) r: Vec<f32>,
+    /// Reward of the discrete critic: `r` minus the gripper-change penalty.
+    pub(crate) r_grip: Vec<f32>,
+    pub(crate) done: Vec<f32>,
+    pub(crate) grip: Vec<u32>,
+    pub(crate) flags: Vec<u32>,
+}
+
+/// The learner: networks, optimisers, temperature, counters, and a cached [`Policy`].
+#[derive(Debug)]
+pub struct Agent {
+    pub(crate) cfg: AgentConfig,
+    pub(crate) nets: Nets,
+    pub(crate) opt_actor: ParamGroup,
+    pub(crate) opt_critic: ParamGroup,
+    pub(crate) opt_grip: Option<ParamGroup>,
+    pub(crate) opt_bc: Option<ParamGroup>,
+    /// log alpha, the entropy temperature's logarithm, with its Adam state.
+    pub(crate) log_alpha: f32,
+    pub(crate) alpha_moments: Moments,
+    pub(crate) alpha_t: u64,
+    pub(crate) rng: ChaCha8Rng,
+    pub(crate) counters: Counters,
+    policy: Option<Policy>,
+}
+
+impl Agent {
+    pub fn new(cfg: &AgentConfig) -> Result<Self, Error> {
+        cfg.validate()?;
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+        let (o, a, h) = (cfg.obs_dim, cfg.act_dim, cfg.hidden);
+        let actor = Mlp::new("actor", o, h, 2 * a, &mut rng)?;
+        let has_critics = cfg.method != Method::Sirius;
+        let m = if has_critics { cfg.critics } else { 0 };
+        let critics = (0..m)
+            .map(|i| Mlp::new(&format!("critic{i}"), o + a, h, cfg.atoms(), &mut rng))
+            .collect::<Result<Vec<_>, _>>()?;
+        let critics_t = (0..m)
+            .map(|i| {
+                let t = Mlp::new(
+                    &format!("critic{i}_target"),
+                    o + a,
+                    h,
+                    cfg.atoms(),
+                    &mut rng,
+                )?;
+                t.copy_from(&critics[i])?;
+                Ok(t)
+            })
+            .collect::<Result<Vec<_>, Error>>()?;
+        let (grip, grip_t) = if cfg.gripper_actions > 0 {
+            let g = Mlp::new("grip", o, h, cfg.gripper_actions, &mut rng)?;
+            let gt = Mlp::new("grip_target", o, h, cfg.gripper_actions, &mut rng)?;
+            gt.copy_from(&g)?;
+            (Some(g), Some(gt))
+        } else {
+            (None, None)
+        };
+        let bc = if cfg.method == Method::Ibrl {
+            Some(Mlp::new("bc", o, h, a, &mut rng)?)
+        } else {
+            None
+        };
+        let opt_actor = ParamGroup::new(&[&actor]);
+        let opt_critic = ParamGroup::new(&critics.iter().collect::<Vec<_>>());
+        let opt_grip = grip.as_ref().map(|g| ParamGroup::new(&[g]));
+        let opt_bc = bc.as_ref().map(|b| ParamGroup::new(&[b]));
+        Ok(Self {
+            cfg: cfg.clone(),
+            nets: Nets {
+                actor,
+                critics,
+                critics_t,
+                grip,
+                grip_t,
+                bc,
+            },
+            opt_actor,
+            opt_critic,
+            opt_grip,
+            opt_bc,
+            log_alpha: cfg.init_temperature.ln(),
+            alpha_moments: Moments::zeros(1),
+            alpha_t: 0,
+            rng,
+            counters: Counters::default(),
+            policy: None,
+        })
+    }
+
+    pub(crate) fn invalidate_policy(&mut self) {
+        self.policy = None;
+    }
+
+    pub fn config(&self) -> &AgentConfig {
+        &self.cfg
+    }
+
+    pub fn counters(&self) -> Counters {
+        self.counters
+    }
+
+    pub fn count_env_steps(&mut self, n: u64) {
+        self.counters.env_steps += n;
+    }
+
+    /// Entropy temperature alpha.
+    pub fn alpha(&self) -> f32 {
+        self.log_alpha.exp()
+    }
+
+    pub fn nets(&self) -> &Nets {
+        &self.nets
+    }
+
+    // -----------------------------------------------------------------------------------------
+    // Rewards
+    // -----------------------------------------------------------------------------------------
+
+    /// The paper's reward (Problem Formulation): the task reward, -1 on a safety violation and
+    /// -1 on the transition before an intervention. HIL-SERL and RLIF use their own rules.
+    pub(crate) fn reward(&self, r: f32, f: u32) -> f32 {
+        match self.cfg.method {
+            Method::HilSerl => hil_serl::reward(&self.cfg, r, f),
+            Method::Rlif => rlif::reward(&self.cfg, r, f),
+            _ => paper_reward(&self.cfg, r, f),
+        }
+    }
+
+    pub(crate) fn tensors(&self, batch: &Batch) -> Result<BatchTensors, Error> {
+        let (o, a) = (self.cfg.obs_dim, self.cfg.act_dim);
+        let b = batch.len();
+        if b == 0
+            || batch.obs.len() != b * o
+            || batch.next_obs.len() != b * o
+            || batch.act.len() != b * a
+            || batch.done.len() != b
+            || batch.gripper.len() != b
+            || batch.flags.len() != b
+        {
+            return Err(Error::Input(format!(
+                "batch of {b} does not match obs {o} / act {a}"
+            )));
+        }
+        if let Some(&g) = batch
+            .gripper
+            .iter()
+            .find(|&&g| g as usize >= self.cfg.gripper_actions.max(1))
+        {
+            return Err(Error::Input(format!("gripper action {g} out of range")));
+        }
+        let dev = Device::Cpu;
+        let r: Vec<f32> = batch
+            .reward
+            .iter()
+            .zip(&batch.flags)
+            .map(|(&r, &f)| self.reward(r, f))
+            .collect();
+        let r_grip = r
+            .iter()
+            .zip(&batch.flags)
+            .map(|(&r, &f)| {
+                if f & flags::GRIPPER_CHANGED != 0 {
+                    r - self.cfg.gripper_change_penalty
+                } else {
+                    r
+                }
+            })
+            .collect();
+        Ok(BatchTensors {
+            b,
+            s: Tensor::from_slice(&batch.obs, (b, o), &dev)?,
+            a: Tensor::from_slice(&batch.act, (b, a), &dev)?,
+            s2: Tensor::from_slice(&batch.next_obs, (b, o), &dev)?,
+            r,
+            r_grip,
+            done: batch.done.clone(),
+            grip: batch.gripper.clone(),
+            flags: batch.flags.clone(),
+        })
+    }
+
+    pub(crate) fn noise(&mut self, rows: usize) -> Result<Tensor, Error> {
+        let mut e = vec![0.0f32; rows * self.cfg.act_dim];
+        normal_fill(&mut self.rng, &mut e);
+        Ok(Tensor::from_vec(e, (rows, self.cfg.act_dim), &Device::Cpu)?)
+    }
+
+    /// `(a, log pi(a|s))` with `a ~ pi(.|s)` reparameterised: `[B, A]` and `[B]`.
+    pub(crate) fn sample_actions(&mut self, s: &Tensor) -> Result<(Tensor, Tensor), Error> {
+        let eps = self.noise(s.dim(0)?)?;
+        let ap = ops::tanh_gaussian(&self.nets.actor.forward(s)?, &eps)?;
+        let a = self.cfg.act_dim;
+        Ok((ap.narrow(1, 0, a)?, ap.narrow(1, a, 1)?.squeeze(1)?))
+    }
+
+    // -----------------------------------------------------------------------------------------
+    // Critic step
+    // -----------------------------------------------------------------------------------------
+
+    /// Target critics' atoms `[B, M * atoms]` at `(s, a)`.
+    pub(crate) fn target_atoms(&self, s: &Tensor, a: &Tensor) -> Result<Tensor, Error> {
+        critic_atoms(&self.nets.critics_t, s, a)
+    }
+
+    /// Bellman targets `y`: `[B, M*K - d]` for quantile critics (Eq. tqc_Q with the terminal
+    /// mask and the entropy term the paper omits for clarity), `[B, 1]` for scalar critics
+    /// (clipped double Q). The next action comes from the method's target policy.
+    pub(crate) fn critic_target(&mut self, bt: &BatchTensors) -> Result<Tensor, Error> {
+        let (a2, lp2) = match self.cfg.method {
+            Method::Ibrl => ibrl::target_action(self, &bt.s2)?,
+            _ => self.sample_actions(&bt.s2)?,
+        };
+        // AWAC's critic is a plain Q-function: no entropy bonus in its target.
+        let alpha = if self.cfg.method == Method::Awac {
+            0.0
+        } else {
+            self.alpha()
+        };
+        let z = self
+            .target_atoms(&bt.s2, &a2)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        let lp2 = lp2.to_vec1::<f32>()?;
+        let mk = self.cfg.critics * self.cfg.atoms();
+        let (y, width) = if self.cfg.distributional() {
+            let keep = self.cfg.kept_atoms();
+            (
+                truncated_targets(&z, mk, keep, &bt.r, &bt.done, &lp2, alpha, self.cfg.gamma),
+                keep,
+            )
+        } else {
+            (
+                clipped_double_q_targets(&z, mk, &bt.r, &bt.done, &lp2, alpha, self.cfg.gamma),
+                1,
+            )
+        };
+        Ok(Tensor::from_vec(y, (bt.b, width), &Device::Cpu)?)
+    }
+
+    /// Quantile critics: the reward-scaled quantile Huber loss (Eq. critic_loss, kappa = R).
+    /// Scalar critics: mean squared TD error over the ensemble.
+    pub(crate) fn critic_loss(&self, bt: &BatchTensors, y: &Tensor) -> Result<Tensor, Error> {
+        let z = critic_atoms(&self.nets.critics, &bt.s, &bt.a)?;
+        if self.cfg.distributional() {
+            Ok(ops::quantile_huber(
+                &z,
+                y,
+                self.cfg.atoms(),
+                self.cfg.kappa(),
+            )?)
+        } else {
+            Ok(z.broadcast_sub(y)?.sqr()?.mean_all()?)
+        }
+    }
+
+    // -----------------------------------------------------------------------------------------
+    // Discrete (gripper) critic step
+    // -----------------------------------------------------------------------------------------
+
+    /// Double DQN (Eq. ddqn_q_loss): `y = r + gamma (1 - done) Q_target(s', argmax_a Q(s', a))`,
+    /// loss `mean (Q(s, g) - y)^2`, with -0.05 in `r` when the gripper state changed.
+    pub(crate) fn gripper_loss(&self, bt: &BatchTensors) -> Result<Option<Tensor>, Error> {
+        let (Some(g), Some(gt)) = (&self.nets.grip, &self.nets.grip_t) else {
+            return Ok(None);
+        };
+        let n = self.cfg.gripper_actions;
+        let q_online = g.forward(&bt.s2)?.flatten_all()?.to_vec1::<f32>()?;
+        let q_target = gt.forward(&bt.s2)?.flatten_all()?.to_vec1::<f32>()?;
+        let y = double_dqn_targets(
+            &q_online,
+            &q_target,
+            n,
+            &bt.r_grip,
+            &bt.done,
+            self.cfg.gamma,
+        );
+        let y = Tensor::from_vec(y, bt.b, &Device::Cpu)?;
+        let q = g.forward(&bt.s)?;
+        let onehot = one_hot(&bt.grip, n)?;
+        let q_sa = (q * onehot)?.sum(1)?;
+        Ok(Some((q_sa - y)?.sqr()?.mean_all()?))
+    }
+
+    // -----------------------------------------------------------------------------------------
+    // Actor and temperature
+    // -----------------------------------------------------------------------------------------
+
+    /// `Q_min(s, a) = min_m (1/K) sum_k z_k^m(s, a)`: `[B]`.
+    pub(crate) fn q_min(&self, s: &Tensor, a: &Tensor) -> Result<Tensor, Error> {
+        q_min_of(&self.nets.critics, s, a)
+    }
+
+    /// Eq. actor loss: `E_s[alpha log pi(a_pi|s) - Q_min(s, a_pi)]`. Returns the loss and
+    /// the batch's log pi (detached) for the temperature step.
+    pub(crate) fn sac_actor_loss(
+        &mut self,
+        bt: &BatchTensors,
+    ) -> Result<(Tensor, Vec<f32>), Error> {
+        let (a_pi, lp) = self.sample_actions(&bt.s)?;
+        let q = self.q_min(&bt.s, &a_pi)?;
+        let loss = ((&lp * self.alpha() as f64)? - q)?.mean_all()?;
+        Ok((loss, lp.to_vec1::<f32>()?))
+    }
+
+    /// SAC's temperature loss `-log alpha (log pi + target_entropy)`: its gradient wrt
+    /// log alpha is `-mean(log pi + target_entropy)`, stepped with Adam like the peer.
+    pub(crate) fn temperature_step(&mut self, log_pi: &[f32]) {
+        let h = self.cfg.target_entropy();
+        let g = -(log_pi.iter().map(|&l| (l + h) as f64).sum::<f64>() / log_pi.len().max(1) as f64)
+            as f32;
+        self.alpha_t += 1;
+        let t = self.alpha_t as i32;
+        let (m, v) = (&mut self.alpha_moments.m[0], &mut self.alpha_moments.v[0]);
+        *m = ADAM_BETA1 * *m + (1.0 - ADAM_BETA1) * g;
+        *v = ADAM_BETA2 * *v + (1.0 - ADAM_BETA2) * g * g;
+        let mhat = *m / (1.0 - ADAM_BETA1.powi(t));
+        let vhat = *v / (1.0 - ADAM_BETA2.powi(t));
+        self.log_alpha -= self.cfg.learning_rate * mhat / (vhat.sqrt() + ADAM_EPS);
+    }
+
+    /// `target <- target + tau (online - target)` for the critics and the gripper critic.
+    pub(crate) fn polyak(&self) -> Result<(), Error> {
+        let tau = self.cfg.polyak_tau;
+        let mut pairs: Vec<(&Mlp, &Mlp)> =
+            self.nets.critics_t.iter().zip(&self.nets.critics).collect();
+        if let (Some(gt), Some(g)) = (&self.nets.grip_t, &self.nets.grip) {
+            pairs.push((gt, g));
+        }
+        for (t, o) in pairs {
+            for ((_, tv), (_, ov)) in t.vars().into_iter().zip(o.vars()) {
+                ops::polyak(tv.as_tensor(), ov.as_tensor(), tau)?;
+            }
+        }
+        Ok(())
+    }
+
+    // -----------------------------------------------------------------------------------------
+    // The update
+    // -----------------------------------------------------------------------------------------
+
+    /// One learner update on `batch` (see the module docs for the steps).
+    pub fn update(&mut self, batch: &Batch) -> Result<UpdateStats, Error> {
+        let bt = self.tensors(batch)?;
+        let lr = self.cfg.learning_rate;
+        self.policy = None;
+        let mut st = UpdateStats::default();
+        if self.cfg.method == Method::Sirius {
+            st = sirius::update(self, &bt)?;
+            self.counters.updates += 1;
+            return Ok(st);
+        }
+        // 1. critics
+        let y = self.critic_target(&bt)?;
+        let closs = self.critic_loss(&bt, &y)?;
+        st.critic_loss = closs.to_scalar::<f32>()?;
+        let grads = closs.backward()?;
+        self.opt_critic.step(&grads, lr)?;
+        // 2. discrete critic
+        if let Some(gl) = self.gripper_loss(&bt)? {
+            st.gripper_loss = gl.to_scalar::<f32>()?;
+            let grads = gl.backward()?;
+            if let Some(opt) = &mut self.opt_grip {
+                opt.step(&grads, lr)?;
+            }
+        }
+        // 3. actor (AWAC: advantage-weighted; IBRL: SAC actor beside its BC policy)
+        let (aloss, log_pi) = match self.cfg.method {
+            Method::Awac => awac::actor_loss(self, &bt)?,
+            _ => self.sac_actor_loss(&bt)?,
+        };
+        st.actor_loss = aloss.to_scalar::<f32>()?;
+        let grads = aloss.backward()?;
+        self.opt_actor.step(&grads, lr)?;
+        // 4. temperature (AWAC has none)
+        if self.cfg.method != Method::Awac {
+            self.temperature_step(&log_pi);
+        }
+        st.log_pi = log_pi.iter().sum::<f32>() / log_pi.len().max(1) as f32;
+        st.alpha = self.alpha();
+        // 5. target networks
+        self.polyak()?;
+        self.counters.updates += 1;
+        Ok(st)
+    }
+
+    /// Gradient norm of every parameter under the loss that trains it, without stepping
+    /// (for the test that every parameter of every network receives a gradient).
+    pub fn grad_norms(&mut self, batch: &Batch) -> Result<Vec<(String, f32)>, Error> {
+        let bt = self.tensors(batch)?;
+        let mut out = vec![];
+        if self.cfg.method == Method::Sirius {
+            return sirius::grad_norms(self, &bt);
+        }
+        let y = self.critic_target(&bt)?;
+        let g = self.critic_loss(&bt, &y)?.backward()?;
+        out.extend(self.opt_critic.grad_norms(&g)?);
+        if let (Some(gl), Some(opt)) = (self.gripper_loss(&bt)?, &self.opt_grip) {
+            out.extend(opt.grad_norms(&gl.backward()?)?);
+        }
+        let (aloss, lp) = match self.cfg.method {
+            Method::Awac => awac::actor_loss(self, &bt)?,
+            _ => self.sac_actor_loss(&bt)?,
+        };
+        out.extend(self.opt_actor.grad_norms(&aloss.backward()?)?);
+        if self.cfg.method != Method::Awac {
+            let h = self.cfg.target_entropy();
+            out.push((
+                "log_alpha".into(),
+                (lp.iter().map(|l| l + h).sum::<f32>() / lp.len() as f32).abs(),
+            ));
+        }
+        if let Some(opt) = &self.opt_bc {
+            let l = ibrl::bc_loss(self, &bt)?;
+            out.extend(opt.grad_norms(&l.backward()?)?);
+        }
+        Ok(out)
+    }
+
+    /// IBRL's behaviour-cloning step (pre-training on intervention/demonstration data).
+    pub fn bc_update(&mut self, batch: &Batch) -> Result<f32, Error> {
+        let bt = self.tensors(batch)?;
+        let loss = ibrl::bc_loss(self, &bt)?;
+        let v = loss.to_scalar::<f32>()?;
+        let grads = loss.backward()?;
+        let lr = self.cfg.learning_rate;
+        match &mut self.opt_bc {
+            Some(opt) => opt.step(&grads, lr)?,
+            None => return Err(Error::Config("bc_update: method has no BC policy".into())),
+        }
+        self.counters.bc_updates += 1;
+        self.policy = None;
+        Ok(v)
+    }
+
+    // -----------------------------------------------------------------------------------------
+    // Decisions
+    // -----------------------------------------------------------------------------------------
+
+    /// The inference copy of the current weights (what the learner publishes).
+    pub fn policy(&self) -> Result<Policy, Error> {
+        Policy::new(&self.cfg, self.weights()?, self.cfg.seed ^ 0x9e37_79b9)
+    }
+
+    pub fn weights(&self) -> Result<PolicyWeights, Error> {
+        Ok(PolicyWeights {
+            version: self.counters.updates,
+            actor: self.nets.actor.snapshot()?,
+            critics: self
+                .nets
+                .critics
+                .iter()
+                .map(|c| c.snapshot())
+                .collect::<Result<_, _>>()?,
+            grip: self.nets.grip.as_ref().map(|g| g.snapshot()).transpose()?,
+            bc: self.nets.bc.as_ref().map(|g| g.snapshot()).transpose()?,
+        })
+    }
+
+    /// Acts with the current weights (refreshing the cached [`Policy`] after updates).
+    pub fn act(&mut self, obs: &[f32], mode: Mode) -> Result<Decision, Error> {
+        if self.policy.is_none() {
+            let mut p = self.policy()?;
+            p.rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ self.counters.updates ^ 0x5eed);
+            self.policy = Some(p);
+        }
+        match &mut self.policy {
+            Some(p) => p.act(obs, mode),
+            None => Err(Error::Config("policy unavailable".into())),
+        }
+    }
+}
+
+/// The paper's reward: task reward, -1 on safety violation, -1 before an intervention.
+pub(crate) fn paper_reward(_cfg: &AgentConfig, r: f32, f: u32) -> f32 {
+    let mut r = r;
+    if f & flags::SAFETY_VIOLATION != 0 {
+        r -= 1.0;
+    }
+    if f & flags::PRE_INTERVENTION != 0 {
+        r -= 1.0;
+    }
+    r
+}
+
+pub(crate) fn critic_atoms(critics: &[Mlp], s: &Tensor, a: &Tensor) -> Result<Tensor, Error> {
+    let x = Tensor::cat(&[s, a], 1)?;
+    let outs = critics
+        .iter()
+        .map(|c| c.forward(&x))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(Tensor::cat(&outs, 1)?)
+}
+
+/// `min_m mean_k z_k^m(s, a)` over the given critics: `[B]`.
+pub(crate) fn q_min_of(critics: &[Mlp], s: &Tensor, a: &Tensor) -> Result<Tensor, Error> {
+    let x = Tensor::cat(&[s, a], 1)?;
+    let mut q: Option<Tensor> = None;
+    for c in critics {
+        let qm = c.forward(&x)?.mean(1)?;
+        q = Some(match q {
+            None => qm,
+            Some(p) => p.minimum(&qm)?,
+        });
+    }
+    q.ok_or_else(|| Error::Config("method has no critics".into()))
+}
+
+/// `log pi(a|s)` of given actions under the tanh-Gaussian head `out: [B, 2A]`: `[B]`
+/// (Gaussian density of `atanh(a)` with the tanh change of variables).
+pub(crate) fn log_prob_of(out: &Tensor, a: &Tensor, act_dim: usize) -> Result<Tensor, Error> {
+    let av = a.flatten_all()?.to_vec1::<f32>()?;
+    let (u, jac): (Vec<f32>, Vec<f32>) = av
+        .iter()
+        .map(|&x| {
+            let x = x.clamp(-1.0 + 1e-6, 1.0 - 1e-6);
+            (x.atanh(), -(1.0 - x * x + 1e-6).ln() - 0.918_938_5)
+        })
+        .unzip();
+    let shape = a.shape();
+    let u = Tensor::from_vec(u, shape, &Device::Cpu)?;
+    let jac = Tensor::from_vec(jac, shape, &Device::Cpu)?;
+    let mu = out.narrow(1, 0, act_dim)?;
+    let ls = out
+        .narrow(1, act_dim, act_dim)?
+        .clamp(ops::LOG_STD_MIN, ops::LOG_STD_MAX)?;
+    let zs = ((u - mu)? * ls.neg()?.exp()?)?;
+    let lp = (((zs.sqr()? * -0.5)? - ls)? + jac)?;
+    Ok(lp.sum(1)?)
+}
+
+pub(crate) fn one_hot(idx: &[u32], n: usize) -> Result<Tensor, Error> {
+    let mut v = vec![0.0f32; idx.len() * n];
+    for (r, &i) in idx.iter().enumerate() {
+        v[r * n + i as usize] = 1.0;
+    }
+    Ok(Tensor::from_vec(v, (idx.len(), n), &Device::Cpu)?)
+}
+
+/// Eq. tqc_Q: per row, sort the M*K target atoms ascending, keep the lowest `keep` = M*K - d,
+/// and form `y_j = r + gamma (1 - done) (z_j - alpha log pi(a'|s'))`.
+#[allow(clippy::too_many_arguments)]
+pub fn truncated_targets(
+    z: &[f32],
+    mk: usize,
+    keep: usize,
+    r: &[f32],
+    done: &[f32],
+    log_pi: &[f32],
+    alpha: f32,
+    gamma: f32,
+) -> Vec<f32> {
+    let mut y = Vec::with_capacity(r.len() * keep);
+    let mut row = vec![0.0f32; mk];
+    for b in 0..r.len() {
+        row.copy_from_slice(&z[b * mk..(b + 1) * mk]);
+        row.sort_unstable_by(f32::total_cmp);
+        let g = gamma * (1.0 - done[b]);
+        y.extend(
+            row[..keep]
+                .iter()
+                .map(|&zj| r[b] + g * (zj - alpha * log_pi[b])),
+        );
+    }
+    y
+}
+
+/// Scalar critics: `y = r + gamma (1 - done) (min_m Q_target^m - alpha log pi)`.
+pub fn clipped_double_q_targets(
+    q: &[f32],
+    m: usize,
+    r: &[f32],
+    done: &[f32],
+    log_pi: &[f32],
+    alpha: f32,
+    gamma: f32,
+) -> Vec<f32> {
+    (0..r.len())
+        .map(|b| {
+            let qmin = q[b * m..(b + 1) * m]
+                .iter()
+                .copied()
+                .fold(f32::INFINITY, f32::min);
+            r[b] + gamma * (1.0 - done[b]) * (qmin - alpha * log_pi[b])
+        })
+        .collect()
+}
+
+/// Double DQN target: the online network picks `argmax_a Q(s', a)`, the target network
+/// values it.
+pub fn double_dqn_targets(
+    q_online: &[f32],
+    q_target: &[f32],
+    n: usize,
+    r: &[f32],
+    done: &[f32],
+    gamma: f32,
+) -> Vec<f32> {
+    (0..r.len())
+        .map(|b| {
+            let row = &q_online[b * n..(b + 1) * n];
+            let best = argmax(row);
+            r[b] + gamma * (1.0 - done[b]) * q_target[b * n + best]
+        })
+        .collect()
+}
+
+fn argmax(v: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, x) in v.iter().enumerate() {
+        if *x > v[best] {
+            best = i;
+        }
+    }
+    best
+}
+
+// ---------------------------------------------------------------------------------------------
+// Policy: the actor-side inference path
+// ---------------------------------------------------------------------------------------------
+
+/// Weights a learner publishes to actors (policy, critics for pessimistic exploration, the
+/// discrete critic, IBRL's BC policy), versioned by the learner's update count.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PolicyWeights {
+    pub version: u64,
+    pub actor: MlpWeights,
+    pub critics: Vec<MlpWeights>,
+    pub grip: Option<MlpWeights>,
+    pub bc: Option<MlpWeights>,
+}
+
+/// Exploration (training episodes) or the deterministic evaluation policy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    Explore,
+    Eval,
+}
+
+/// One decision: the continuous action and the discrete (gripper) action.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decision {
+    pub action: Vec<f32>,
+    pub gripper: Option<u32>,
+}
+
+/// How an exploring policy picks among samples.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Selection {
+    /// GAINS: best of N candidates by the lower-tail score.
+    Pessimistic,
+    /// IBRL: the RL sample or the BC action, whichever has the higher Q_min.
+    Ibrl,
+    /// One sample of pi.
+    Single,
+}
+
+/// Inference-only policy with preallocated buffers: no allocation per decision.
+#[derive(Debug)]
+pub struct Policy {
+    w: PolicyWeights,
+    obs_dim: usize,
+    act_dim: usize,
+    candidates: usize,
+    atoms: usize,
+    lower: usize,
+    selection: Selection,
+    pub(crate) rng: ChaCha8Rng,
+    scratch: Scratch,
+    head: Vec<f32>,
+    eps: Vec<f32>,
+    x: Vec<f32>,
+    z: Vec<Vec<f32>>,
+    score: Vec<f32>,
+    grip_q: Vec<f32>,
+}
+
+impl Policy {
+    pub fn new(cfg: &AgentConfig, w: PolicyWeights, seed: u64) -> Result<Self, Error> {
+        let (o, a) = (cfg.obs_dim, cfg.act_dim);
+        if w.actor.inp != o || w.actor.out != 2 * a {
+            return Err(Error::Config(format!(
+                "policy weights are for obs {} / act {}, config says {o} / {a}",
+                w.actor.inp,
+                w.actor.out / 2
+            )));
+        }
+        let selection = match cfg.method {
+            Method::Gains if cfg.ablation.pessimistic_exploration => Selection::Pessimistic,
+            Method::Ibrl => Selection::Ibrl,
+            _ => Selection::Single,
+        };
+        let n = match selection {
+            Selection::Pessimistic => cfg.candidates,
+            Selection::Ibrl => 2,
+            Selection::Single => 1,
+        };
+        let m = w.critics.len();
+        Ok(Self {
+            obs_dim: o,
+            act_dim: a,
+            candidates: n,
+            atoms: cfg.atoms(),
+            lower: cfg.lower_tail_atoms(),
+            selection,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            scratch: Scratch::default(),
+            head: vec![0.0; 2 * a],
+            eps: vec![0.0; n * a],
+            x: vec![0.0; n * (o + a)],
+            z: vec![vec![0.0; n * cfg.atoms()]; m],
+            score: vec![0.0; n],
+            grip_q: vec![0.0; cfg.gripper_actions],
+            w,
+        })
+    }
+
+    pub fn version(&self) -> u64 {
+        self.w.version
+    }
+
+    /// Explore: GAINS samples N candidates from pi, scores each by the mean of its sorted
+    /// atoms with tau_j <= tau_th (min over critics) and executes the best (Eq. pessimistic
+    /// exploration); IBRL and the other baselines as in [`Selection`]. Eval: `tanh(mu)`.
+    /// The gripper action is the discrete critic's argmax.
+    pub fn act(&mut self, obs: &[f32], mode: Mode) -> Result<Decision, Error> {
+        let (o, a) = (self.obs_dim, self.act_dim);
+        if obs.len() != o {
+            return Err(Error::Input(format!(
+                "observation has {} values, policy wants {o}",
+                obs.len()
+            )));
+        }
+        if obs.iter().any(|v| !v.is_finite()) {
+            return Err(Error::Input("observation is not finite".into()));
+        }
+        self.w
+            .actor
+            .forward(obs, 1, &mut self.scratch, &mut self.head);
+        let gripper = self.gripper(obs);
+        if mode == Mode::Eval {
+            let action = self.head[..a].iter().map(|m| m.tanh()).collect();
+            return Ok(Decision { action, gripper });
+        }
+        let n = self.candidates;
+        let samples = if self.selection == Selection::Ibrl {
+            1
+        } else {
+            n
+        };
+        normal_fill(&mut self.rng, &mut self.eps[..samples * a]);
+        let oa = o + a;
+        for c in 0..samples {
+            let row = &mut self.x[c * oa..(c + 1) * oa];
+            row[..o].copy_from_slice(obs);
+            for i in 0..a {
+                let ls = self.head[a + i].clamp(ops::LOG_STD_MIN, ops::LOG_STD_MAX);
+                row[o + i] = (self.head[i] + ls.exp() * self.eps[c * a + i]).tanh();
+            }
+        }
+        if self.selection == Selection::Single {
+            return Ok(Decision {
+                action: self.x[o..oa].to_vec(),
+                gripper,
+            });
+        }
+        if self.selection == Selection::Ibrl {
+            let bc = self
+                .w
+                .bc
+                .as_ref()
+                .ok_or_else(|| Error::Config("IBRL policy without BC weights".into()))?;
+            let mut bc_out = vec![0.0f32; a];
+            bc.forward(obs, 1, &mut self.scratch, &mut bc_out);
+            let row = &mut self.x[oa..2 * oa];
+            row[..o].copy_from_slice(obs);
+            row[o..]
+                .iter_mut()
+                .zip(&bc_out)
+                .for_each(|(d, v)| *d = v.tanh());
+        }
+        self.score_candidates(n);
+        let best = argmax(&self.score[..n]);
+        Ok(Decision {
+            action: self.x[best * oa + o..(best + 1) * oa].to_vec(),
+            gripper,
+        })
+    }
+
+    /// `score[c] = min_m mean(sort(z^m(s, a_c))[..lower])`.
+    fn score_candidates(&mut self, n: usize) {
+        let k = self.atoms;
+        self.score[..n].fill(f32::INFINITY);
+        for (c, z) in self.w.critics.iter().zip(&mut self.z) {
+            c.forward(&self.x, n, &mut self.scratch, z);
+            for (s, row) in self.score[..n].iter_mut().zip(z.chunks_exact_mut(k)) {
+                row.sort_unstable_by(f32::total_cmp);
+                let v = row[..self.lower].iter().sum::<f32>() / self.lower as f32;
+                *s = s.min(v);
+            }
+        }
+    }
+
+    fn gripper(&mut self, obs: &[f32]) -> Option<u32> {
+        let g = self.w.grip.as_ref()?;
+        g.forward(obs, 1, &mut self.scratch, &mut self.grip_q);
+        Some(argmax(&self.grip_q) as u32)
+    }
+
+    /// Scores the given candidate actions (rows of `actions`) as exploration would:
+    /// returns the index it would execute. For tests and diagnostics.
+    pub fn pick_among(&mut self, obs: &[f32], actions: &[f32]) -> Result<usize, Error> {
+        let (o, a) = (self.obs_dim, self.act_dim);
+        let n = actions.len() / a;
+        if obs.len() != o || n == 0 || n * a != actions.len() {
+            return Err(Error::Input("pick_among: bad shapes".into()));
+        }
+        self.x.resize(n * (o + a), 0.0);
+        self.score.resize(n, 0.0);
+        for z in &mut self.z {
+            z.resize(n * self.atoms, 0.0);
+        }
+        for c in 0..n {
+            let row = &mut self.x[c * (o + a)..(c + 1) * (o + a)];
+            row[..o].copy_from_slice(obs);
+            row[o..].copy_from_slice(&actions[c * a..(c + 1) * a]);
+        }
+        self.score_candidates(n);
+        Ok(argmax(&self.score[..n]))
+    }
+}

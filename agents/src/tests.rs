@@ -1,0 +1,440 @@
+//! Behaviour tests across the crate: gradients reach every parameter, targets, selection,
+//! Double DQN, Polyak, checkpoints, and a small learning problem.
+
+use candle_core::{Device, Tensor};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::config::{Ablation, AgentConfig, Method, RlifVariant};
+use crate::gains::{double_dqn_targets, truncated_targets};
+use crate::nn::normal_fill;
+use crate::{Agent, Batch, Error, Mode, flags};
+
+fn small(method: Method) -> AgentConfig {
+    AgentConfig {
+        method,
+        hidden: 32,
+        batch_size: 16,
+        online_capacity: 64,
+        intervention_capacity: 64,
+        ..Default::default()
+    }
+}
+
+fn batch(cfg: &AgentConfig, seed: u64) -> Batch {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let b = cfg.batch_size;
+    let mut bt = Batch {
+        obs: vec![0.0; b * cfg.obs_dim],
+        next_obs: vec![0.0; b * cfg.obs_dim],
+        reward: vec![0.0; b],
+        ..Default::default()
+    };
+    normal_fill(&mut rng, &mut bt.obs);
+    normal_fill(&mut rng, &mut bt.next_obs);
+    normal_fill(&mut rng, &mut bt.reward);
+    bt.act = (0..b * cfg.act_dim)
+        .map(|_| rng.random_range(-0.9..0.9))
+        .collect();
+    bt.gripper = (0..b).map(|i| (i % 2) as u32).collect();
+    bt.done = (0..b).map(|i| if i % 5 == 0 { 1.0 } else { 0.0 }).collect();
+    let fl = [
+        0,
+        flags::INTERVENTION,
+        flags::PRE_INTERVENTION,
+        flags::DEMO,
+        flags::PRE_INTERVENTION_WINDOW,
+        flags::GRIPPER_CHANGED,
+    ];
+    bt.flags = (0..b).map(|i| fl[i % fl.len()]).collect();
+    bt
+}
+
+#[test]
+fn every_parameter_of_every_network_of_every_method_gets_a_nonzero_gradient() {
+    let mut cfgs: Vec<AgentConfig> = [
+        Method::Gains,
+        Method::HilSerl,
+        Method::Rlif,
+        Method::Awac,
+        Method::Sirius,
+        Method::Ibrl,
+    ]
+    .into_iter()
+    .map(small)
+    .collect();
+    for abl in [
+        Ablation {
+            pessimistic_exploration: false,
+            ..Default::default()
+        },
+        Ablation {
+            distributional: false,
+            ..Default::default()
+        },
+        Ablation {
+            reward_scaled_huber: false,
+            ..Default::default()
+        },
+    ] {
+        cfgs.push(AgentConfig {
+            ablation: abl,
+            ..small(Method::Gains)
+        });
+    }
+    for cfg in cfgs {
+        let mut agent = Agent::new(&cfg).unwrap();
+        let norms = agent.grad_norms(&batch(&cfg, 1)).unwrap();
+        // Every trainable parameter is listed once (target networks are not trained).
+        let mut trainable = agent.nets.actor.vars().len();
+        trainable += agent
+            .nets
+            .critics
+            .iter()
+            .map(|c| c.vars().len())
+            .sum::<usize>();
+        trainable += agent.nets.grip.as_ref().map_or(0, |g| g.vars().len());
+        trainable += agent.nets.bc.as_ref().map_or(0, |g| g.vars().len());
+        let uses_alpha = !matches!(cfg.method, Method::Awac | Method::Sirius);
+        assert_eq!(
+            norms.len(),
+            trainable + uses_alpha as usize,
+            "{:?}",
+            cfg.method
+        );
+        for (name, n) in &norms {
+            assert!(
+                *n > 0.0 && n.is_finite(),
+                "{:?}: `{name}` got gradient norm {n}",
+                cfg.method
+            );
+        }
+        // And an update runs (no parameter is missing a gradient there either).
+        agent.update(&batch(&cfg, 2)).unwrap();
+    }
+}
+
+#[test]
+fn truncation_keeps_exactly_the_lowest_atoms() {
+    // One row of M*K = 6 atoms, keep 4 (d = 2): the two largest (9 and 7) are dropped.
+    let z = [7.0, 1.0, 9.0, 0.0, 3.0, 2.0];
+    let y = truncated_targets(&z, 6, 4, &[1.0], &[0.0], &[0.0], 0.0, 0.5);
+    assert_eq!(y, vec![1.0, 1.5, 2.0, 2.5]);
+    // Terminal: only the reward. Entropy: y_j = r + gamma (z_j - alpha log pi).
+    assert_eq!(
+        truncated_targets(&z, 6, 4, &[1.0], &[1.0], &[0.0], 0.0, 0.5),
+        vec![1.0; 4]
+    );
+    let y = truncated_targets(&z, 6, 4, &[0.0], &[0.0], &[2.0], 0.5, 1.0);
+    assert_eq!(y, vec![-1.0, 0.0, 1.0, 2.0]);
+}
+
+#[test]
+fn critic_target_uses_the_target_networks() {
+    let cfg = small(Method::Gains);
+    let mut agent = Agent::new(&cfg).unwrap();
+    let b = batch(&cfg, 3);
+    let bt = agent.tensors(&b).unwrap();
+    let rng0 = agent.rng.clone();
+    let y0 = agent
+        .critic_target(&bt)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    // Shifting every target atom by +100 shifts y by gamma (1 - done) 100 ...
+    for t in &agent.nets.critics_t {
+        let (_, bias) = t.vars().pop().unwrap();
+        bias.set(&(bias.as_tensor() + 100.0).unwrap()).unwrap();
+    }
+    agent.rng = rng0.clone();
+    let y1 = agent
+        .critic_target(&bt)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let keep = cfg.kept_atoms();
+    for (i, (a, b1)) in y0.iter().zip(&y1).enumerate() {
+        let want = cfg.gamma * (1.0 - bt.done[i / keep]) * 100.0;
+        assert!(
+            (b1 - a - want).abs() < 1e-3,
+            "row {}: {a} -> {b1}",
+            i / keep
+        );
+    }
+    // ... while changing the online critics changes nothing.
+    for c in &agent.nets.critics {
+        let (_, bias) = c.vars().pop().unwrap();
+        bias.set(&(bias.as_tensor() - 55.0).unwrap()).unwrap();
+    }
+    agent.rng = rng0;
+    let y2 = agent
+        .critic_target(&bt)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    assert_eq!(y1, y2);
+}
+
+#[test]
+fn double_dqn_uses_the_online_argmax_and_the_target_value() {
+    // Online prefers action 1; target values action 1 at -3 (and action 0 at 10).
+    let y = double_dqn_targets(
+        &[1.0, 5.0, 2.0, 0.0],
+        &[10.0, -3.0, 4.0, 8.0],
+        2,
+        &[1.0, 0.5],
+        &[0.0, 1.0],
+        0.9,
+    );
+    assert!((y[0] - (1.0 + 0.9 * -3.0)).abs() < 1e-6);
+    assert_eq!(y[1], 0.5); // terminal
+}
+
+#[test]
+fn gripper_change_penalty_reaches_only_the_discrete_critic() {
+    let cfg = small(Method::Gains);
+    let agent = Agent::new(&cfg).unwrap();
+    let mut b = batch(&cfg, 4);
+    b.flags = vec![flags::GRIPPER_CHANGED; cfg.batch_size];
+    let bt = agent.tensors(&b).unwrap();
+    for i in 0..cfg.batch_size {
+        assert!((bt.r[i] - b.reward[i]).abs() < 1e-6);
+        assert!((bt.r_grip[i] - (b.reward[i] - 0.05)).abs() < 1e-6);
+    }
+}
+
+#[test]
+fn polyak_moves_targets_by_tau_after_an_update() {
+    let cfg = small(Method::Gains);
+    let mut agent = Agent::new(&cfg).unwrap();
+    let before: Vec<f32> = agent.nets.critics_t[0].vars()[0]
+        .1
+        .as_tensor()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    agent.update(&batch(&cfg, 5)).unwrap();
+    let online: Vec<f32> = agent.nets.critics[0].vars()[0]
+        .1
+        .as_tensor()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let after: Vec<f32> = agent.nets.critics_t[0].vars()[0]
+        .1
+        .as_tensor()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let mut moved = false;
+    for ((b, o), a) in before.iter().zip(&online).zip(&after) {
+        let want = b + cfg.polyak_tau * (o - b);
+        assert!((a - want).abs() < 1e-6);
+        moved |= (a - b).abs() > 0.0;
+    }
+    assert!(moved);
+}
+
+/// Lower-tail score on hand-built atoms: the candidate with the best mean but a bad lower
+/// tail loses to a safer one.
+#[test]
+fn pessimistic_score_prefers_the_better_lower_tail() {
+    // K = 4, tau = (0.125, 0.375, 0.625, 0.875); tau_th 0.5 keeps the lowest 2.
+    let cfg = AgentConfig {
+        quantiles: 4,
+        drop_per_critic: 1,
+        ..small(Method::Gains)
+    };
+    assert_eq!(cfg.lower_tail_atoms(), 2);
+    let risky = [-10.0f32, 20.0, 30.0, 40.0]; // mean 20, lower mean 5
+    let safe = [6.0f32, 7.0, 8.0, 9.0]; // mean 7.5, lower mean 6.5
+    let lower = |z: &[f32]| {
+        let mut v = z.to_vec();
+        v.sort_by(f32::total_cmp);
+        v[..2].iter().sum::<f32>() / 2.0
+    };
+    assert!(lower(&safe) > lower(&risky));
+    // The same rule through the Policy with real networks: its pick must equal the argmax of
+    // scores computed independently from the candle critics.
+    let mut agent = Agent::new(&cfg).unwrap();
+    agent.update(&batch(&cfg, 6)).unwrap();
+    let mut policy = agent.policy().unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let mut obs = vec![0.0f32; cfg.obs_dim];
+    normal_fill(&mut rng, &mut obs);
+    let n = 8;
+    let acts: Vec<f32> = (0..n * cfg.act_dim)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let picked = policy.pick_among(&obs, &acts).unwrap();
+    let s = Tensor::from_vec(obs.repeat(n), (n, cfg.obs_dim), &Device::Cpu).unwrap();
+    let a = Tensor::from_vec(acts.clone(), (n, cfg.act_dim), &Device::Cpu).unwrap();
+    let x = Tensor::cat(&[&s, &a], 1).unwrap();
+    let mut scores = vec![f32::INFINITY; n];
+    for c in &agent.nets.critics {
+        let z = c.forward(&x).unwrap().to_vec2::<f32>().unwrap();
+        for (sc, row) in scores.iter_mut().zip(&z) {
+            *sc = sc.min(lower(row));
+        }
+    }
+    let want = (0..n)
+        .max_by(|&i, &j| scores[i].total_cmp(&scores[j]))
+        .unwrap();
+    assert_eq!(picked, want, "scores {scores:?}");
+}
+
+#[test]
+fn decisions_have_the_right_shape_and_eval_is_deterministic() {
+    for method in [Method::Gains, Method::HilSerl, Method::Ibrl, Method::Sirius] {
+        let cfg = small(method);
+        let mut agent = Agent::new(&cfg).unwrap();
+        let obs = vec![0.3f32; cfg.obs_dim];
+        let d = agent.act(&obs, Mode::Explore).unwrap();
+        assert_eq!(d.action.len(), cfg.act_dim);
+        assert!(d.action.iter().all(|a| a.abs() <= 1.0));
+        assert!(d.gripper.unwrap() < 2);
+        let e1 = agent.act(&obs, Mode::Eval).unwrap();
+        let e2 = agent.act(&obs, Mode::Eval).unwrap();
+        assert_eq!(e1, e2);
+        assert!(matches!(
+            agent.act(&[0.0; 3], Mode::Eval),
+            Err(Error::Input(_))
+        ));
+        assert!(matches!(
+            agent.act(&vec![f32::NAN; cfg.obs_dim], Mode::Eval),
+            Err(Error::Input(_))
+        ));
+    }
+}
+
+#[test]
+fn rlif_original_sees_only_the_intervention_signal() {
+    let mut cfg = small(Method::Rlif);
+    cfg.rlif.variant = RlifVariant::Original;
+    let agent = Agent::new(&cfg).unwrap();
+    let b = batch(&cfg, 7);
+    let bt = agent.tensors(&b).unwrap();
+    for (i, &f) in b.flags.iter().enumerate() {
+        let want = if f & flags::PRE_INTERVENTION != 0 {
+            -1.0
+        } else {
+            0.0
+        };
+        assert_eq!(bt.r[i], want);
+    }
+}
+
+#[test]
+fn checkpoint_resumes_exactly_and_refuses_bad_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("ck.safetensors");
+    let cfg = small(Method::Gains);
+    let mut a = Agent::new(&cfg).unwrap();
+    for s in 0..3 {
+        a.update(&batch(&cfg, 10 + s)).unwrap();
+    }
+    a.count_env_steps(123);
+    a.save(&path).unwrap();
+    let mut b = Agent::new(&AgentConfig {
+        seed: 99,
+        ..cfg.clone()
+    })
+    .unwrap();
+    b.load(&path).unwrap();
+    assert_eq!(b.counters(), a.counters());
+    assert_eq!(b.alpha(), a.alpha());
+    // Same weights, moments, temperature and RNG: the next updates are identical.
+    for s in 0..2 {
+        let (sa, sb) = (
+            a.update(&batch(&cfg, 20 + s)).unwrap(),
+            b.update(&batch(&cfg, 20 + s)).unwrap(),
+        );
+        assert_eq!(sa, sb);
+    }
+
+    let bytes = std::fs::read(&path).unwrap();
+    let refuse = |data: &[u8], cfg: &AgentConfig, what: &str| {
+        let p = dir.path().join("bad.safetensors");
+        std::fs::write(&p, data).unwrap();
+        let mut c = Agent::new(cfg).unwrap();
+        let before = c.nets.actor.snapshot().unwrap();
+        let e = c.load(&p).unwrap_err();
+        assert!(matches!(e, Error::Checkpoint { .. }), "{e}");
+        assert!(
+            e.to_string().contains(what),
+            "`{e}` should mention `{what}`"
+        );
+        assert_eq!(
+            c.nets.actor.snapshot().unwrap(),
+            before,
+            "a refused load changed the agent"
+        );
+    };
+    let mut flipped = bytes.clone();
+    let n = flipped.len();
+    flipped[n - 10] ^= 0x40; // inside the last tensor's data
+    refuse(&flipped, &cfg, "checksum");
+    refuse(&bytes[..bytes.len() / 2], &cfg, "corrupted");
+    refuse(&bytes, &small(Method::Rlif), "method");
+    refuse(
+        &bytes,
+        &AgentConfig {
+            hidden: 16,
+            ..cfg.clone()
+        },
+        "shape",
+    );
+}
+
+/// A one-step problem (done = 1): reward 1 - |a - a*|^2 summed, a* fixed. GAINS's critic and
+/// actor must move the deterministic action towards a*.
+#[test]
+fn gains_learns_a_one_step_problem() {
+    let cfg = AgentConfig {
+        obs_dim: 2,
+        act_dim: 2,
+        gripper_actions: 0,
+        hidden: 32,
+        batch_size: 64,
+        learning_rate: 3e-3,
+        init_temperature: 0.01,
+        ..small(Method::Gains)
+    };
+    let target = [0.5f32, -0.4];
+    let mut agent = Agent::new(&cfg).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let obs = [0.1f32, -0.2];
+    let dist = |a: &[f32]| ((a[0] - target[0]).powi(2) + (a[1] - target[1]).powi(2)).sqrt();
+    let start = dist(&agent.act(&obs, Mode::Eval).unwrap().action);
+    for _ in 0..300 {
+        let mut b = Batch::default();
+        for _ in 0..cfg.batch_size {
+            let a = [
+                rng.random_range(-1.0..1.0f32),
+                rng.random_range(-1.0..1.0f32),
+            ];
+            let r = 1.0 - (a[0] - target[0]).powi(2) - (a[1] - target[1]).powi(2);
+            b.push(&crate::Transition {
+                obs: &obs,
+                action: &a,
+                gripper: 0,
+                reward: r,
+                done: true,
+                next_obs: &obs,
+                flags: 0,
+            });
+        }
+        agent.update(&b).unwrap();
+    }
+    let end = dist(&agent.act(&obs, Mode::Eval).unwrap().action);
+    assert!(end < 0.15 && end < start, "distance to a* {start} -> {end}");
+}
