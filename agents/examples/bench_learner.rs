@@ -13,6 +13,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             other => return Err(format!("unknown argument {other}").into()),
         }
     }
+    agents::tune_allocator();
     let dir = std::env::temp_dir().join(format!("agents-bench-{}", std::process::id()));
     let report = agents::bench::run_learner_bench(&opts, &dir)?;
     let _ = std::fs::remove_dir_all(&dir);

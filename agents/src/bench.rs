@@ -46,6 +46,9 @@ pub struct BenchReport {
     pub updates_per_s: f64,
     pub update_ms_p50: f64,
     pub update_ms_p99: f64,
+    /// Median process CPU time per update (all threads; spin-waits included). Less sensitive
+    /// than wall time to other load on a shared machine.
+    pub update_cpu_ms_p50: f64,
     pub decision_us_p50: f64,
     pub decision_us_p99: f64,
     /// Learner RSS after filling both buffers with `transitions_per_buffer` and updating.
@@ -88,6 +91,25 @@ pub fn peer_batch(cfg: &AgentConfig, rng: &mut ChaCha8Rng) -> Batch {
     batch
 }
 
+/// Process CPU time (CLOCK_PROCESS_CPUTIME_ID), seconds.
+fn cpu_seconds() -> f64 {
+    #[repr(C)]
+    struct Timespec {
+        sec: i64,
+        nsec: i64,
+    }
+    unsafe extern "C" {
+        fn clock_gettime(clk: i32, ts: *mut Timespec) -> i32;
+    }
+    let mut ts = Timespec { sec: 0, nsec: 0 };
+    // SAFETY: clock_gettime writes one timespec through the pointer.
+    let rc = unsafe { clock_gettime(2, &mut ts) };
+    if rc != 0 {
+        return 0.0;
+    }
+    ts.sec as f64 + ts.nsec as f64 * 1e-9
+}
+
 fn rss_mib() -> Option<f64> {
     let s = std::fs::read_to_string("/proc/self/status").ok()?;
     let line = s.lines().find(|l| l.starts_with("VmRSS:"))?;
@@ -107,15 +129,18 @@ pub fn run_learner_bench(opts: &BenchOptions, run_dir: &Path) -> Result<BenchRep
     let batch = peer_batch(&cfg, &mut rng);
 
     let mut times = Vec::with_capacity(opts.iters);
+    let mut cpu = Vec::with_capacity(opts.iters);
     for i in 0..opts.iters + opts.warmup {
-        let t = Instant::now();
+        let (t, c) = (Instant::now(), cpu_seconds());
         agent.update(&batch)?;
-        let dt = t.elapsed().as_secs_f64();
+        let (dt, dc) = (t.elapsed().as_secs_f64(), cpu_seconds() - c);
         if i >= opts.warmup {
             times.push(dt);
+            cpu.push(dc);
         }
     }
     let (upd_med, upd_p99) = percentiles(times);
+    let (cpu_med, _) = percentiles(cpu);
 
     let mut policy = agent.policy()?;
     let mut obs = vec![0.0f32; cfg.obs_dim];
@@ -169,6 +194,7 @@ pub fn run_learner_bench(opts: &BenchOptions, run_dir: &Path) -> Result<BenchRep
         updates_per_s: 1.0 / upd_med,
         update_ms_p50: upd_med * 1e3,
         update_ms_p99: upd_p99 * 1e3,
+        update_cpu_ms_p50: cpu_med * 1e3,
         decision_us_p50: dec_med * 1e6,
         decision_us_p99: dec_p99 * 1e6,
         rss_mib: rss,

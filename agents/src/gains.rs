@@ -32,6 +32,8 @@ pub(crate) const ADAM_EPS: f32 = 1e-8;
 #[derive(Debug)]
 pub(crate) struct ParamGroup {
     pub(crate) names: Vec<String>,
+    /// Named blocks of each tensor (`theta` holds a whole MLP), for per-parameter reports.
+    pub(crate) segments: Vec<Vec<(String, std::ops::Range<usize>)>>,
     pub(crate) vars: Vec<Var>,
     pub(crate) moments: Vec<Moments>,
     /// Adam step count t.
@@ -40,16 +42,23 @@ pub(crate) struct ParamGroup {
 
 impl ParamGroup {
     pub(crate) fn new(nets: &[&Mlp]) -> Self {
-        let (mut names, mut vars, mut moments) = (vec![], vec![], vec![]);
+        let (mut names, mut vars, mut moments, mut segments) = (vec![], vec![], vec![], vec![]);
         for net in nets {
             for (n, v) in net.vars() {
                 moments.push(Moments::zeros(v.elem_count()));
                 names.push(n);
                 vars.push(v.clone());
+                let segs = net.dims().segments();
+                segments.push(
+                    segs.into_iter()
+                        .map(|(s, r, _)| (format!("{}.{s}", net.name()), r))
+                        .collect(),
+                );
             }
         }
         Self {
             names,
+            segments,
             vars,
             moments,
             t: 0,
@@ -77,15 +86,33 @@ impl ParamGroup {
         Ok(())
     }
 
-    /// L2 norm of each parameter's gradient in `grads` (0 when absent).
+    /// L2 norm of the gradient of each parameter block (every weight matrix, bias, gamma
+    /// and beta separately); 0 when the loss did not reach it.
     pub(crate) fn grad_norms(&self, grads: &GradStore) -> Result<Vec<(String, f32)>, Error> {
         let mut out = vec![];
-        for (v, n) in self.vars.iter().zip(&self.names) {
-            let norm = match grads.get(v.as_tensor()) {
-                Some(g) => g.sqr()?.sum_all()?.to_scalar::<f32>()?.sqrt(),
-                None => 0.0,
+        for (v, segs) in self.vars.iter().zip(&self.segments) {
+            let g = match grads.get(v.as_tensor()) {
+                Some(g) => g.flatten_all()?.to_vec1::<f32>()?,
+                None => vec![0.0; v.elem_count()],
             };
-            out.push((n.clone(), norm));
+            for (name, r) in segs {
+                let h = r.len() / 3;
+                // LayerNorm blocks hold three parameters: report each.
+                if name.ends_with(".ln") {
+                    for (i, part) in ["bias", "gamma", "beta"].iter().enumerate() {
+                        let s = &g[r.start + i * h..r.start + (i + 1) * h];
+                        out.push((
+                            format!("{name}.{part}"),
+                            s.iter().map(|x| x * x).sum::<f32>().sqrt(),
+                        ));
+                    }
+                } else {
+                    out.push((
+                        name.clone(),
+                        g[r.clone()].iter().map(|x| x * x).sum::<f32>().sqrt(),
+                    ));
+                }
+            }
         }
         Ok(out)
     }
@@ -418,6 +445,7 @@ impl Agent {
     // -----------------------------------------------------------------------------------------
 
     /// `Q_min(s, a) = min_m (1/K) sum_k z_k^m(s, a)`: `[B]`.
+    /// The critics are constants here: gradients flow only into `a`.
     pub(crate) fn q_min(&self, s: &Tensor, a: &Tensor) -> Result<Tensor, Error> {
         q_min_of(&self.nets.critics, s, a)
     }
@@ -623,12 +651,13 @@ pub(crate) fn critic_atoms(critics: &[Mlp], s: &Tensor, a: &Tensor) -> Result<Te
     Ok(Tensor::cat(&outs, 1)?)
 }
 
-/// `min_m mean_k z_k^m(s, a)` over the given critics: `[B]`.
+/// `min_m mean_k z_k^m(s, a)` over the given critics: `[B]`. The critics are frozen (no
+/// parameter gradient; the actor loss only needs dQ/da).
 pub(crate) fn q_min_of(critics: &[Mlp], s: &Tensor, a: &Tensor) -> Result<Tensor, Error> {
     let x = Tensor::cat(&[s, a], 1)?;
     let mut q: Option<Tensor> = None;
     for c in critics {
-        let qm = c.forward(&x)?.mean(1)?;
+        let qm = c.forward_frozen(&x)?.mean(1)?;
         q = Some(match q {
             None => qm,
             Some(p) => p.minimum(&qm)?,
@@ -809,11 +838,11 @@ pub struct Policy {
 impl Policy {
     pub fn new(cfg: &AgentConfig, w: PolicyWeights, seed: u64) -> Result<Self, Error> {
         let (o, a) = (cfg.obs_dim, cfg.act_dim);
-        if w.actor.inp != o || w.actor.out != 2 * a {
+        if w.actor.dims.inp != o || w.actor.dims.out != 2 * a {
             return Err(Error::Config(format!(
                 "policy weights are for obs {} / act {}, config says {o} / {a}",
-                w.actor.inp,
-                w.actor.out / 2
+                w.actor.dims.inp,
+                w.actor.dims.out / 2
             )));
         }
         let selection = match cfg.method {

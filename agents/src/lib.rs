@@ -61,3 +61,23 @@ pub enum Error {
     #[error("no gradient reached parameter `{0}`")]
     MissingGradient(String),
 }
+
+/// Keeps freed memory in the process heap instead of returning it to the kernel (glibc
+/// `mallopt`). candle allocates a fresh buffer for every tensor; with glibc's defaults each
+/// update re-faults ~20% of its time in page faults and zeroing of fresh pages. Process-wide:
+/// call it once at start-up of a learner or benchmark binary. No-op off glibc.
+pub fn tune_allocator() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        const M_TRIM_THRESHOLD: i32 = -1;
+        const M_MMAP_THRESHOLD: i32 = -3;
+        unsafe extern "C" {
+            fn mallopt(param: i32, value: i32) -> i32;
+        }
+        // SAFETY: mallopt only changes glibc malloc tunables; any value is valid input.
+        unsafe {
+            mallopt(M_MMAP_THRESHOLD, 256 << 20);
+            mallopt(M_TRIM_THRESHOLD, 1 << 30);
+        }
+    }
+}

@@ -1,27 +1,72 @@
-//! The paper's two-layer MLP (256 units, LayerNorm, SiLU), as trainable candle `Var`s
-//! ([`Mlp`]) and as a plain-slice inference copy for the actor's decisions ([`MlpWeights`]).
+//! The paper's two-layer MLP (256 units, LayerNorm, SiLU): `x -> [Linear -> LayerNorm ->
+//! SiLU] x 2 -> Linear`, the PyTorch peer's `mlp()`.
 //!
-//! Layout: `x -> [Linear -> LayerNorm -> SiLU] x 2 -> Linear`, the same as the PyTorch peer's
-//! `mlp()`. Linear weights are stored `[in, out]` (so `x @ w` needs no transpose) and each
-//! hidden layer's linear bias sits with the LayerNorm parameters in one `[3, H]` tensor
-//! `(bias, gamma, beta)`, the operand of the fused [`ops::ln_silu`].
+//! All parameters of one MLP live in a single flat `Var` (`theta`), and the whole forward pass
+//! is one candle custom op ([`MlpOp`]) with a hand-written backward: three gemm calls and two
+//! fused LayerNorm+SiLU kernels each way, the activations saved for the backward pass, no
+//! per-layer graph nodes. Stock candle spends most of this update in per-op allocations,
+//! zero-filled matmul outputs and gradient accumulation; this does the same arithmetic.
+//! `frozen` forwards (the critics inside the actor loss) return no parameter gradient and skip
+//! computing it.
+//!
+//! `theta` layout, row-major: `w0 [in, H] | ln0 [3, H] | w1 [H, H] | ln1 [3, H] | w2 [H, out] |
+//! b2 [out]`, where `lnX` rows are (linear bias, LayerNorm gamma, LayerNorm beta), the operand
+//! of [`ops::ln_silu`]. [`MlpWeights`] is the same data as plain slices for inference.
 
-use candle_core::{DType, Device, Tensor, Var};
+use std::ops::Range;
+use std::sync::Mutex;
+
+use candle_core::{CpuStorage, CustomOp2, Device, Layout, Shape, Storage, Tensor, Var, bail};
 use rand::Rng;
 
 use crate::{Error, ops};
+
+type CResult<T> = candle_core::Result<T>;
+
+/// Shapes of one MLP and the offsets of its parameters in `theta`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MlpDims {
+    pub inp: usize,
+    pub hidden: usize,
+    pub out: usize,
+}
+
+impl MlpDims {
+    /// `(name, range, shape)` of each parameter block in `theta`.
+    pub fn segments(&self) -> [(&'static str, Range<usize>, [usize; 2]); 6] {
+        let (i, h, o) = (self.inp, self.hidden, self.out);
+        let mut at = 0;
+        let mut seg = |n: usize| {
+            let r = at..at + n;
+            at += n;
+            r
+        };
+        [
+            ("l0.w", seg(i * h), [i, h]),
+            ("l0.ln", seg(3 * h), [3, h]),
+            ("l1.w", seg(h * h), [h, h]),
+            ("l1.ln", seg(3 * h), [3, h]),
+            ("out.w", seg(h * o), [h, o]),
+            ("out.b", seg(o), [1, o]),
+        ]
+    }
+
+    pub fn len(&self) -> usize {
+        let (i, h, o) = (self.inp, self.hidden, self.out);
+        i * h + 3 * h + h * h + 3 * h + h * o + o
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
 
 /// One MLP of trainable parameters.
 #[derive(Debug)]
 pub struct Mlp {
     name: String,
-    dims: (usize, usize, usize),
-    w0: Var,
-    ln0: Var,
-    w1: Var,
-    ln1: Var,
-    w2: Var,
-    b2: Var,
+    dims: MlpDims,
+    theta: Var,
 }
 
 impl Mlp {
@@ -34,136 +79,146 @@ impl Mlp {
         out: usize,
         rng: &mut impl Rng,
     ) -> Result<Self, Error> {
-        let dev = Device::Cpu;
-        let lin =
-            |rng: &mut dyn rand::RngCore, i: usize, o: usize| -> Result<(Var, Vec<f32>), Error> {
-                let bound = 1.0 / (i as f32).sqrt();
-                let w = (0..i * o)
-                    .map(|_| rng.random_range(-bound..bound))
-                    .collect::<Vec<_>>();
-                let b = (0..o)
-                    .map(|_| rng.random_range(-bound..bound))
-                    .collect::<Vec<_>>();
-                Ok((Var::from_vec(w, (i, o), &dev)?, b))
-            };
-        let ln = |b: Vec<f32>| -> Result<Var, Error> {
-            let h = b.len();
-            let mut p = b;
-            p.extend(std::iter::repeat_n(1.0f32, h));
-            p.extend(std::iter::repeat_n(0.0f32, h));
-            Ok(Var::from_vec(p, (3, h), &dev)?)
+        let dims = MlpDims { inp, hidden, out };
+        let mut theta = Vec::with_capacity(dims.len());
+        let mut lin = |theta: &mut Vec<f32>, i: usize, o: usize| -> Vec<f32> {
+            let bound = 1.0 / (i as f32).sqrt();
+            theta.extend((0..i * o).map(|_| rng.random_range(-bound..bound)));
+            (0..o).map(|_| rng.random_range(-bound..bound)).collect()
         };
-        let (w0, b0) = lin(rng, inp, hidden)?;
-        let (w1, b1) = lin(rng, hidden, hidden)?;
-        let (w2, b2) = lin(rng, hidden, out)?;
+        let ln = |theta: &mut Vec<f32>, b: Vec<f32>| {
+            let h = b.len();
+            theta.extend(b);
+            theta.extend(std::iter::repeat_n(1.0f32, h));
+            theta.extend(std::iter::repeat_n(0.0f32, h));
+        };
+        let b0 = lin(&mut theta, inp, hidden);
+        ln(&mut theta, b0);
+        let b1 = lin(&mut theta, hidden, hidden);
+        ln(&mut theta, b1);
+        let b2 = lin(&mut theta, hidden, out);
+        theta.extend(b2);
         Ok(Self {
             name: name.to_string(),
-            dims: (inp, hidden, out),
-            w0,
-            ln0: ln(b0)?,
-            w1,
-            ln1: ln(b1)?,
-            w2,
-            b2: Var::from_vec(b2, out, &dev)?,
+            dims,
+            theta: Var::from_vec(theta, dims.len(), &Device::Cpu)?,
         })
     }
 
-    pub fn dims(&self) -> (usize, usize, usize) {
+    pub fn dims(&self) -> MlpDims {
         self.dims
     }
 
-    /// `x: [B, in] -> [B, out]`.
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor, Error> {
-        let h = ops::ln_silu(&x.matmul(self.w0.as_tensor())?, self.ln0.as_tensor())?;
-        let h = ops::ln_silu(&h.matmul(self.w1.as_tensor())?, self.ln1.as_tensor())?;
-        Ok(h.matmul(self.w2.as_tensor())?
-            .broadcast_add(self.b2.as_tensor())?)
+    pub fn name(&self) -> &str {
+        &self.name
     }
 
-    /// Parameters with their checkpoint names, in a fixed order.
+    /// `x: [B, in] -> [B, out]`, gradients for `x` (when it is tracked) and `theta`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor, Error> {
+        Ok(x.apply_op2(self.theta.as_tensor(), MlpOp::new(self.dims, false))?)
+    }
+
+    /// As [`Mlp::forward`] but treating the parameters as constants: the backward pass
+    /// computes only the gradient wrt `x` (the critics inside the actor loss).
+    pub fn forward_frozen(&self, x: &Tensor) -> Result<Tensor, Error> {
+        Ok(x.apply_op2(self.theta.as_tensor(), MlpOp::new(self.dims, true))?)
+    }
+
+    /// The trainable tensor with its checkpoint name.
     pub fn vars(&self) -> Vec<(String, &Var)> {
-        let n = &self.name;
-        vec![
-            (format!("{n}.l0.w"), &self.w0),
-            (format!("{n}.l0.ln"), &self.ln0),
-            (format!("{n}.l1.w"), &self.w1),
-            (format!("{n}.l1.ln"), &self.ln1),
-            (format!("{n}.out.w"), &self.w2),
-            (format!("{n}.out.b"), &self.b2),
-        ]
+        vec![(format!("{}.theta", self.name), &self.theta)]
+    }
+
+    pub fn theta(&self) -> &Var {
+        &self.theta
     }
 
     /// Copies every parameter of `other` (same shapes) into `self`.
     pub fn copy_from(&self, other: &Mlp) -> Result<(), Error> {
-        for ((_, d), (_, s)) in self.vars().into_iter().zip(other.vars()) {
-            d.set(&s.as_tensor().copy()?)?;
+        if self.dims != other.dims {
+            return Err(Error::Config(format!(
+                "copy_from: {:?} vs {:?}",
+                self.dims, other.dims
+            )));
         }
+        self.theta.set(&other.theta.as_tensor().copy()?)?;
         Ok(())
     }
 
     /// A plain-slice copy for inference.
     pub fn snapshot(&self) -> Result<MlpWeights, Error> {
-        let v = |t: &Var| -> Result<Vec<f32>, Error> {
-            Ok(t.as_tensor()
-                .to_dtype(DType::F32)?
-                .flatten_all()?
-                .to_vec1::<f32>()?)
-        };
-        let (inp, hidden, out) = self.dims;
-        Ok(MlpWeights {
-            inp,
-            hidden,
-            out,
-            w0: v(&self.w0)?,
-            ln0: v(&self.ln0)?,
-            w1: v(&self.w1)?,
-            ln1: v(&self.ln1)?,
-            w2: v(&self.w2)?,
-            b2: v(&self.b2)?,
-        })
+        MlpWeights::from_theta(self.dims, self.theta.as_tensor().to_vec1::<f32>()?)
     }
 }
 
 /// Inference-only copy of an [`Mlp`]: what the learner publishes and the actor runs.
 #[derive(Debug, Clone, PartialEq)]
 pub struct MlpWeights {
-    pub inp: usize,
-    pub hidden: usize,
-    pub out: usize,
-    pub w0: Vec<f32>,
-    pub ln0: Vec<f32>,
-    pub w1: Vec<f32>,
-    pub ln1: Vec<f32>,
-    pub w2: Vec<f32>,
-    pub b2: Vec<f32>,
+    pub dims: MlpDims,
+    pub theta: Vec<f32>,
 }
 
-/// `dst[m, n] = a[m, k] @ b[k, n]`, all row-major, single-threaded (decisions are small).
-fn matmul(dst: &mut [f32], a: &[f32], b: &[f32], m: usize, k: usize, n: usize) {
-    assert!(dst.len() >= m * n && a.len() >= m * k && b.len() >= k * n);
-    // SAFETY: the slices cover the row-major m x k, k x n and m x n extents asserted above.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
+impl MlpWeights {
+    pub fn from_theta(dims: MlpDims, theta: Vec<f32>) -> Result<Self, Error> {
+        if theta.len() != dims.len() {
+            return Err(Error::Config(format!(
+                "theta has {} values, {:?} needs {}",
+                theta.len(),
+                dims,
+                dims.len()
+            )));
+        }
+        Ok(Self { dims, theta })
+    }
+
+    /// `x: [rows, in]` -> `out: [rows, out]`, no allocation once `scratch` has grown.
+    pub fn forward(&self, x: &[f32], rows: usize, scratch: &mut Scratch, out: &mut [f32]) {
+        let d = self.dims;
+        let h = d.hidden;
+        let [w0, ln0, w1, ln1, w2, b2] = d.segments().map(|(_, r, _)| &self.theta[r]);
+        scratch.a.resize(rows * h, 0.0);
+        scratch.b.resize(rows * h, 0.0);
+        mm(
+            &mut scratch.a,
             false,
-            a.as_ptr(),
-            1,
-            k as isize,
-            b.as_ptr(),
-            1,
-            n as isize,
-            0.0,
-            1.0,
+            x,
+            (d.inp, 1),
+            w0,
+            (h, 1),
+            rows,
+            d.inp,
+            h,
             false,
+        );
+        ops::ln_silu_slices(&scratch.a, ln0, h, &mut scratch.b);
+        mm(
+            &mut scratch.a,
             false,
+            &scratch.b,
+            (h, 1),
+            w1,
+            (h, 1),
+            rows,
+            h,
+            h,
             false,
-            gemm::Parallelism::None,
-        )
+        );
+        ops::ln_silu_slices(&scratch.a, ln1, h, &mut scratch.b);
+        for r in out[..rows * d.out].chunks_exact_mut(d.out) {
+            r.copy_from_slice(b2);
+        }
+        mm(
+            out,
+            true,
+            &scratch.b,
+            (h, 1),
+            w2,
+            (d.out, 1),
+            rows,
+            h,
+            d.out,
+            false,
+        );
     }
 }
 
@@ -174,20 +229,285 @@ pub struct Scratch {
     b: Vec<f32>,
 }
 
-impl MlpWeights {
-    /// `x: [rows, inp]` -> `out: [rows, out]`, no allocation once `scratch` has grown.
-    pub fn forward(&self, x: &[f32], rows: usize, scratch: &mut Scratch, out: &mut [f32]) {
-        let h = self.hidden;
-        scratch.a.resize(rows * h, 0.0);
-        scratch.b.resize(rows * h, 0.0);
-        matmul(&mut scratch.a, x, &self.w0, rows, self.inp, h);
-        ops::ln_silu_slices(&scratch.a, &self.ln0, h, &mut scratch.b);
-        matmul(&mut scratch.a, &scratch.b, &self.w1, rows, h, h);
-        ops::ln_silu_slices(&scratch.a, &self.ln1, h, &mut scratch.b);
-        matmul(out, &scratch.b, &self.w2, rows, h, self.out);
-        for r in out[..rows * self.out].chunks_exact_mut(self.out) {
-            r.iter_mut().zip(&self.b2).for_each(|(o, b)| *o += b);
+/// `dst[m, n] (+)= a[m, k] @ b[k, n]` with `a`, `b` given as (row stride, column stride) so
+/// transposes are free; `dst` row-major. `acc` adds to `dst` instead of overwriting it.
+#[allow(clippy::too_many_arguments)]
+fn mm(
+    dst: &mut [f32],
+    acc: bool,
+    a: &[f32],
+    (a_rs, a_cs): (usize, usize),
+    b: &[f32],
+    (b_rs, b_cs): (usize, usize),
+    m: usize,
+    k: usize,
+    n: usize,
+    parallel: bool,
+) {
+    let span =
+        |rs: usize, cs: usize, r: usize, c: usize| (r.max(1) - 1) * rs + (c.max(1) - 1) * cs + 1;
+    assert!(
+        dst.len() >= m * n
+            && a.len() >= span(a_rs, a_cs, m, k)
+            && b.len() >= span(b_rs, b_cs, k, n)
+    );
+    let threads = if parallel {
+        candle_core::utils::get_num_threads()
+    } else {
+        1
+    };
+    let par = if threads > 1 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: the asserts above bound every element the strided m x k, k x n and m x n views
+    // touch; the three slices do not overlap (dst is a unique borrow).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            acc,
+            a.as_ptr(),
+            a_cs as isize,
+            a_rs as isize,
+            b.as_ptr(),
+            b_cs as isize,
+            b_rs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            par,
+        )
+    }
+}
+
+/// Activations saved by the forward pass for the backward pass.
+#[derive(Debug)]
+struct Saved {
+    h0: Vec<f32>,
+    a0: Vec<f32>,
+    h1: Vec<f32>,
+    a1: Vec<f32>,
+}
+
+/// The whole MLP as one differentiable candle op: `(x [B, in], theta [P]) -> [B, out]`.
+struct MlpOp {
+    dims: MlpDims,
+    frozen: bool,
+    saved: Mutex<Option<Saved>>,
+}
+
+impl MlpOp {
+    fn new(dims: MlpDims, frozen: bool) -> Self {
+        Self {
+            dims,
+            frozen,
+            saved: Mutex::new(None),
         }
+    }
+}
+
+fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> CResult<&'a [f32]> {
+    let Some((a, b)) = l.contiguous_offsets() else {
+        bail!("{what}: input must be contiguous")
+    };
+    Ok(&s.as_slice::<f32>()?[a..b])
+}
+
+/// Reads a contiguous f32 CPU tensor's data without copying it, for `f`.
+fn with_data<T>(t: &Tensor, f: impl FnOnce(&[f32]) -> CResult<T>) -> CResult<T> {
+    let t = t.contiguous()?;
+    let (st, l) = t.storage_and_layout();
+    match &*st {
+        Storage::Cpu(c) => f(contiguous(c, l, "mlp")?),
+        _ => bail!("mlp: CPU tensors only"),
+    }
+}
+
+impl CustomOp2 for MlpOp {
+    fn name(&self) -> &'static str {
+        "mlp"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let d = self.dims;
+        let (rows, inp) = match l1.dims() {
+            [r, c] => (*r, *c),
+            other => bail!("mlp: x must be [B, in], got {other:?}"),
+        };
+        if inp != d.inp || l2.dims() != [d.len()] {
+            bail!(
+                "mlp: x {:?} / theta {:?} do not match {d:?}",
+                l1.dims(),
+                l2.dims()
+            )
+        }
+        let x = contiguous(s1, l1, "mlp x")?;
+        let th = contiguous(s2, l2, "mlp theta")?;
+        let [w0, ln0, w1, ln1, w2, b2] = d.segments().map(|(_, r, _)| &th[r]);
+        let h = d.hidden;
+        let n = rows * h;
+        let (mut h0, mut a0, mut h1, mut a1) =
+            (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        mm(&mut h0, false, x, (inp, 1), w0, (h, 1), rows, inp, h, true);
+        ops::ln_silu_slices(&h0, ln0, h, &mut a0);
+        mm(&mut h1, false, &a0, (h, 1), w1, (h, 1), rows, h, h, true);
+        ops::ln_silu_slices(&h1, ln1, h, &mut a1);
+        let mut out: Vec<f32> = b2.iter().copied().cycle().take(rows * d.out).collect();
+        mm(
+            &mut out,
+            true,
+            &a1,
+            (h, 1),
+            w2,
+            (d.out, 1),
+            rows,
+            h,
+            d.out,
+            true,
+        );
+        let mut saved = self
+            .saved
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("mlp: poisoned".into()))?;
+        *saved = Some(Saved { h0, a0, h1, a1 });
+        Ok((CpuStorage::F32(out), Shape::from((rows, d.out))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        theta: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> CResult<(Option<Tensor>, Option<Tensor>)> {
+        let d = self.dims;
+        let (rows, h, o) = (x.dim(0)?, d.hidden, d.out);
+        let Some(sv) = self
+            .saved
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("mlp: poisoned".into()))?
+            .take()
+        else {
+            bail!("mlp: backward ran twice")
+        };
+        let want_dx = x.track_op();
+        let want_dtheta = !self.frozen;
+        if !want_dx && !want_dtheta {
+            return Ok((None, None));
+        }
+        let g = grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        with_data(theta, |th| {
+            let segs = d.segments();
+            let [w0, ln0, w1, ln1, w2, _b2] = segs.clone().map(|(_, r, _)| &th[r]);
+            let mut dth = if want_dtheta {
+                vec![0.0f32; d.len()]
+            } else {
+                vec![]
+            };
+            let n = rows * h;
+            // out = a1 @ w2 + b2
+            if want_dtheta {
+                let (dw2, db2) = (&segs[4].1, &segs[5].1);
+                mm(
+                    &mut dth[dw2.clone()],
+                    false,
+                    &sv.a1,
+                    (1, h),
+                    &g,
+                    (o, 1),
+                    h,
+                    rows,
+                    o,
+                    true,
+                );
+                for r in g.chunks_exact(o) {
+                    dth[db2.clone()]
+                        .iter_mut()
+                        .zip(r)
+                        .for_each(|(a, b)| *a += b);
+                }
+            }
+            let mut da = vec![0.0f32; n];
+            mm(&mut da, false, &g, (o, 1), w2, (1, o), rows, o, h, true);
+            // a1 = ln_silu(h1; ln1), h1 = a0 @ w1
+            let mut dh = vec![0.0f32; n];
+            let mut dln = vec![0.0f32; 3 * h];
+            ops::ln_silu_bwd_slices(&sv.h1, ln1, &da, h, &mut dh, &mut dln);
+            if want_dtheta {
+                dth[segs[3].1.clone()].copy_from_slice(&dln);
+                mm(
+                    &mut dth[segs[2].1.clone()],
+                    false,
+                    &sv.a0,
+                    (1, h),
+                    &dh,
+                    (h, 1),
+                    h,
+                    rows,
+                    h,
+                    true,
+                );
+            }
+            mm(&mut da, false, &dh, (h, 1), w1, (1, h), rows, h, h, true);
+            // a0 = ln_silu(h0; ln0), h0 = x @ w0
+            dln.iter_mut().for_each(|v| *v = 0.0);
+            ops::ln_silu_bwd_slices(&sv.h0, ln0, &da, h, &mut dh, &mut dln);
+            let dx = if want_dx {
+                let mut dx = vec![0.0f32; rows * d.inp];
+                mm(
+                    &mut dx,
+                    false,
+                    &dh,
+                    (h, 1),
+                    w0,
+                    (1, h),
+                    rows,
+                    h,
+                    d.inp,
+                    true,
+                );
+                Some(Tensor::from_vec(dx, (rows, d.inp), x.device())?)
+            } else {
+                None
+            };
+            let dtheta = if want_dtheta {
+                dth[segs[1].1.clone()].copy_from_slice(&dln);
+                with_data(x, |xs| {
+                    mm(
+                        &mut dth[segs[0].1.clone()],
+                        false,
+                        xs,
+                        (1, d.inp),
+                        &dh,
+                        (h, 1),
+                        d.inp,
+                        rows,
+                        h,
+                        true,
+                    );
+                    Ok(())
+                })?;
+                Some(Tensor::from_vec(dth, d.len(), theta.device())?)
+            } else {
+                None
+            };
+            drop(sv);
+            Ok((dx, dtheta))
+        })
     }
 }
 
@@ -203,6 +523,154 @@ pub fn normal_fill(rng: &mut impl Rng, dst: &mut [f32]) {
 mod tests {
     use super::*;
     use rand::SeedableRng;
+
+    /// The same MLP from stock candle ops (matmul, broadcast add, LayerNorm by hand, SiLU).
+    fn reference(m: &Mlp, x: &Tensor) -> Tensor {
+        let d = m.dims();
+        let th = m.theta().as_tensor();
+        let seg = |i: usize| {
+            let (_, r, s) = d.segments()[i].clone();
+            th.narrow(0, r.start, r.len())
+                .unwrap()
+                .reshape((s[0], s[1]))
+                .unwrap()
+        };
+        let ln_silu = |h: &Tensor, p: &Tensor| {
+            let h = h.broadcast_add(&p.get(0).unwrap()).unwrap();
+            let mean = h.mean_keepdim(1).unwrap();
+            let c = h.broadcast_sub(&mean).unwrap();
+            let var = c.sqr().unwrap().mean_keepdim(1).unwrap();
+            let xh = c
+                .broadcast_div(&(var + ops::LN_EPS as f64).unwrap().sqrt().unwrap())
+                .unwrap();
+            let y = xh
+                .broadcast_mul(&p.get(1).unwrap())
+                .unwrap()
+                .broadcast_add(&p.get(2).unwrap())
+                .unwrap();
+            candle_nn::ops::silu(&y).unwrap()
+        };
+        let a0 = ln_silu(&x.matmul(&seg(0)).unwrap(), &seg(1));
+        let a1 = ln_silu(&a0.matmul(&seg(2)).unwrap(), &seg(3));
+        a1.matmul(&seg(4)).unwrap().broadcast_add(&seg(5)).unwrap()
+    }
+
+    #[test]
+    fn fused_mlp_matches_stock_candle_forward_and_gradients() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let m = Mlp::new("q", 7, 16, 5, &mut rng).unwrap();
+        // Non-trivial LayerNorm parameters so their gradients are exercised.
+        let mut th = m.theta().as_tensor().to_vec1::<f32>().unwrap();
+        th.iter_mut()
+            .for_each(|v| *v += rng.random_range(-0.3..0.3));
+        m.theta()
+            .set(&Tensor::from_vec(th, m.dims().len(), &Device::Cpu).unwrap())
+            .unwrap();
+        let mut xv = vec![0.0f32; 4 * 7];
+        normal_fill(&mut rng, &mut xv);
+        let x = Var::from_vec(xv, (4, 7), &Device::Cpu).unwrap();
+        let w = Tensor::from_vec(
+            (0..20).map(|i| i as f32 / 10.0 - 1.0).collect(),
+            (4, 5),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let fused = m.forward(x.as_tensor()).unwrap();
+        let stock = reference(&m, x.as_tensor());
+        let diff = (&fused - &stock)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(diff < 1e-4, "forward differs by {diff}");
+        let gf = (fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let gs = (stock * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        for t in [x.as_tensor(), m.theta().as_tensor()] {
+            let a = gf
+                .get(t)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            let b = gs
+                .get(t)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            for (i, (p, q)) in a.iter().zip(&b).enumerate() {
+                assert!(
+                    (p - q).abs() < 1e-4 * (1.0 + q.abs()),
+                    "grad {i}: fused {p} vs stock {q}"
+                );
+            }
+        }
+        // Frozen: gradient for x only, the same values.
+        let ff = m.forward_frozen(x.as_tensor()).unwrap();
+        let g = (ff * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        assert!(g.get(m.theta().as_tensor()).is_none());
+        let a = g
+            .get(x.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let b = gs
+            .get(x.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert!(
+            a.iter()
+                .zip(&b)
+                .all(|(p, q)| (p - q).abs() < 1e-4 * (1.0 + q.abs()))
+        );
+    }
+
+    #[test]
+    fn fused_mlp_backward_matches_finite_differences() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let m = Mlp::new("q", 3, 8, 2, &mut rng).unwrap();
+        let x = Tensor::from_vec(
+            vec![0.3f32, -1.2, 0.8, 1.5, 0.1, -0.4],
+            (2, 3),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let loss = |m: &Mlp| m.forward(&x).unwrap().sqr().unwrap().sum_all().unwrap();
+        let g = loss(&m).backward().unwrap();
+        let g = g
+            .get(m.theta().as_tensor())
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let base = m.theta().as_tensor().to_vec1::<f32>().unwrap();
+        for i in (0..base.len()).step_by(7) {
+            let eval = |delta: f32| {
+                let mut p = base.clone();
+                p[i] += delta;
+                m.theta()
+                    .set(&Tensor::from_vec(p, base.len(), &Device::Cpu).unwrap())
+                    .unwrap();
+                loss(&m).to_scalar::<f32>().unwrap() as f64
+            };
+            let fd = ((eval(1e-2) - eval(-1e-2)) / 2e-2) as f32;
+            let err = (fd - g[i]).abs() / fd.abs().max(g[i].abs()).max(1e-2);
+            assert!(
+                err < 3e-2,
+                "theta[{i}]: backward {} vs finite diff {fd}",
+                g[i]
+            );
+        }
+    }
 
     #[test]
     fn snapshot_forward_matches_candle_forward() {

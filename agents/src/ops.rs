@@ -46,9 +46,75 @@ pub fn ln_silu(x: &Tensor, p: &Tensor) -> CResult<Tensor> {
 
 struct LnSilu;
 
+/// Backward of [`ln_silu`] on plain slices: writes dx, accumulates (db, dgamma, dbeta) into
+/// `dp` (`[3, H]`).
+pub fn ln_silu_bwd_slices(
+    x: &[f32],
+    p: &[f32],
+    dout: &[f32],
+    h: usize,
+    dx: &mut [f32],
+    dp: &mut [f32],
+) {
+    ln_silu_bwd(x, p, dout, h, dx, dp)
+}
+
 /// [`ln_silu`] on plain row-major slices (the inference path), `x: [R, H]`, `p: [3, H]`.
 pub fn ln_silu_slices(x: &[f32], p: &[f32], h: usize, out: &mut [f32]) {
     ln_silu_fwd(x, p, h, out)
+}
+
+// Reductions with 16 independent lanes: one accumulator is a serial dependency chain that the
+// compiler may not reorder (no fast-math), which left these kernels latency-bound. Fixed-size
+// chunks also let it drop every bounds check.
+
+#[inline(always)]
+fn sum16(v: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 16];
+    let mut it = v.chunks_exact(16);
+    for c in &mut it {
+        let c: &[f32; 16] = c.try_into().unwrap_or(&[0.0; 16]);
+        for j in 0..16 {
+            acc[j] += c[j];
+        }
+    }
+    acc.iter().sum::<f32>() + it.remainder().iter().sum::<f32>()
+}
+
+#[inline(always)]
+fn sumsq_dev16(v: &[f32], mean: f32) -> f32 {
+    let mut acc = [0.0f32; 16];
+    let mut it = v.chunks_exact(16);
+    for c in &mut it {
+        let c: &[f32; 16] = c.try_into().unwrap_or(&[0.0; 16]);
+        for j in 0..16 {
+            let d = c[j] - mean;
+            acc[j] += d * d;
+        }
+    }
+    let tail: f32 = it.remainder().iter().map(|x| (x - mean) * (x - mean)).sum();
+    acc.iter().sum::<f32>() + tail
+}
+
+#[inline(always)]
+fn dot16(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 16];
+    let mut ia = a.chunks_exact(16);
+    let mut ib = b.chunks_exact(16);
+    for (ca, cb) in (&mut ia).zip(&mut ib) {
+        let ca: &[f32; 16] = ca.try_into().unwrap_or(&[0.0; 16]);
+        let cb: &[f32; 16] = cb.try_into().unwrap_or(&[0.0; 16]);
+        for j in 0..16 {
+            acc[j] += ca[j] * cb[j];
+        }
+    }
+    let tail: f32 = ia
+        .remainder()
+        .iter()
+        .zip(ib.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    acc.iter().sum::<f32>() + tail
 }
 
 multiversion! {
@@ -57,20 +123,15 @@ fn ln_silu_fwd(x: &[f32], p: &[f32], h: usize, out: &mut [f32]) {
     let (g, beta) = rest.split_at(h);
     let inv_h = 1.0 / h as f32;
     for (xr, or) in x.chunks_exact(h).zip(out.chunks_exact_mut(h)) {
-        let mut mean = 0.0f32;
-        for i in 0..h {
-            or[i] = xr[i] + b[i];
-            mean += or[i];
+        for ((o, x), b) in or.iter_mut().zip(xr).zip(b) {
+            *o = x + b;
         }
-        mean *= inv_h;
-        let mut var = 0.0f32;
-        for v in or.iter() {
-            var += (v - mean) * (v - mean);
-        }
-        let rstd = 1.0 / (var * inv_h + LN_EPS).sqrt();
-        for i in 0..h {
-            let y = (or[i] - mean) * rstd * g[i] + beta[i];
-            or[i] = y * simd::sigmoid(y);
+        let mean = sum16(or) * inv_h;
+        let var = sumsq_dev16(or, mean) * inv_h;
+        let rstd = 1.0 / (var + LN_EPS).sqrt();
+        for ((o, g), beta) in or.iter_mut().zip(g).zip(beta) {
+            let y = (*o - mean) * rstd * g + beta;
+            *o = y * simd::sigmoid(y);
         }
     }
 }
@@ -86,39 +147,36 @@ fn ln_silu_bwd(x: &[f32], p: &[f32], dout: &[f32], h: usize, dx: &mut [f32], dp:
     let inv_h = 1.0 / h as f32;
     let mut xhat = vec![0.0f32; h];
     for ((xr, dor), dxr) in x.chunks_exact(h).zip(dout.chunks_exact(h)).zip(dx.chunks_exact_mut(h)) {
-        let mut mean = 0.0f32;
-        for i in 0..h {
-            xhat[i] = xr[i] + b[i];
-            mean += xhat[i];
+        for ((xh, x), b) in xhat.iter_mut().zip(xr).zip(b) {
+            *xh = x + b;
         }
-        mean *= inv_h;
-        let mut var = 0.0f32;
-        for v in xhat.iter() {
-            var += (v - mean) * (v - mean);
-        }
-        let rstd = 1.0 / (var * inv_h + LN_EPS).sqrt();
+        let mean = sum16(&xhat) * inv_h;
+        let var = sumsq_dev16(&xhat, mean) * inv_h;
+        let rstd = 1.0 / (var + LN_EPS).sqrt();
         // dxr holds dxhat first; the two row means follow from it.
-        let mut m1 = 0.0f32;
-        let mut m2 = 0.0f32;
-        for i in 0..h {
-            let xh = (xhat[i] - mean) * rstd;
-            xhat[i] = xh;
-            let y = xh * g[i] + beta[i];
+        for (((((xh, d), dout), g), beta), (dg, dbeta)) in xhat
+            .iter_mut()
+            .zip(dxr.iter_mut())
+            .zip(dor)
+            .zip(g)
+            .zip(beta)
+            .zip(dg.iter_mut().zip(dbeta.iter_mut()))
+        {
+            let v = (*xh - mean) * rstd;
+            *xh = v;
+            let y = v * g + beta;
             let s = simd::sigmoid(y);
-            let dy = dor[i] * s * (1.0 + y * (1.0 - s));
-            dbeta[i] += dy;
-            dg[i] += dy * xh;
-            let dxh = dy * g[i];
-            dxr[i] = dxh;
-            m1 += dxh;
-            m2 += dxh * xh;
+            let dy = dout * s * (1.0 + y * (1.0 - s));
+            *dbeta += dy;
+            *dg += dy * v;
+            *d = dy * g;
         }
-        m1 *= inv_h;
-        m2 *= inv_h;
-        for i in 0..h {
-            let d = rstd * (dxr[i] - m1 - xhat[i] * m2);
-            dxr[i] = d;
-            db[i] += d;
+        let m1 = sum16(dxr) * inv_h;
+        let m2 = dot16(dxr, &xhat) * inv_h;
+        for ((d, xh), db) in dxr.iter_mut().zip(&xhat).zip(db.iter_mut()) {
+            let v = rstd * (*d - m1 - xh * m2);
+            *d = v;
+            *db += v;
         }
     }
 }
@@ -217,26 +275,27 @@ struct QuantileHuber {
 }
 
 multiversion! {
-/// Returns the summed loss and writes the summed gradient (both unscaled).
+/// Returns the summed loss and writes the summed gradient (both unscaled). Vectorised over
+/// the M*K predicted atoms (contiguous, with their taus) for each target atom y_j.
 fn qh_kernel(z: &[f32], y: &[f32], mk: usize, j: usize, k: usize, kappa: f32, dz: &mut [f32]) -> f64 {
+    let taus: Vec<f32> = (0..mk).map(|c| ((c % k) as f32 + 0.5) / k as f32).collect();
+    let mut loss = vec![0.0f32; mk];
     let mut total = 0.0f64;
     for ((zr, yr), dr) in z.chunks_exact(mk).zip(y.chunks_exact(j)).zip(dz.chunks_exact_mut(mk)) {
-        for (c, (&zi, d)) in zr.iter().zip(dr.iter_mut()).enumerate() {
-            let tau = ((c % k) as f32 + 0.5) / k as f32;
-            let mut loss = 0.0f32;
-            let mut grad = 0.0f32;
-            for &yj in yr {
+        loss.iter_mut().for_each(|l| *l = 0.0);
+        dr.iter_mut().for_each(|d| *d = 0.0);
+        for &yj in yr {
+            for (((&zi, &tau), d), l) in zr.iter().zip(&taus).zip(dr.iter_mut()).zip(loss.iter_mut()) {
                 let delta = yj - zi;
                 let w = if delta < 0.0 { 1.0 - tau } else { tau };
                 let ad = delta.abs();
                 let h = if ad <= kappa { 0.5 * delta * delta } else { kappa * (ad - 0.5 * kappa) };
-                loss += w * h;
+                *l += w * h;
                 // dL_H/d(delta) = clamp(delta, -kappa, kappa); d(delta)/dz = -1.
-                grad -= w * delta.clamp(-kappa, kappa);
+                *d -= w * delta.max(-kappa).min(kappa);
             }
-            total += loss as f64;
-            *d = grad;
         }
+        total += loss.iter().map(|&l| l as f64).sum::<f64>();
     }
     total
 }

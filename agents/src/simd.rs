@@ -9,7 +9,9 @@ pub fn exp(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_359_4;
     const LN2_LO: f32 = -2.121_944_4e-4;
-    let x = x.clamp(-87.0, 88.0);
+    // max/min (not clamp) so NaN maps to -87: `n` below is then always finite and in range.
+    #[allow(clippy::manual_clamp)] // clamp keeps NaN; this maps it to -87
+    let x = x.max(-87.0).min(88.0);
     let n = (x * LOG2E + 0.5).floor();
     let f = x - n * LN2_HI - n * LN2_LO;
     let p = 1.987_569_1e-4_f32;
@@ -19,8 +21,11 @@ pub fn exp(x: f32) -> f32 {
     let p = p * f + 1.666_666_5e-1;
     let p = p * f + 0.5;
     let e = p * f * f + f + 1.0;
-    // 2^n through the exponent bits; n is in [-126, 127] after the clamp.
-    e * f32::from_bits(((n as i32 + 127) as u32) << 23)
+    // 2^n through the exponent bits. `as i32` would add a scalar NaN/saturation check per
+    // lane; n is finite and in [-126, 128) here.
+    // SAFETY: n is finite and within i32 range (x was clamped to [-87, 88] above).
+    let ni = unsafe { n.to_int_unchecked::<i32>() };
+    e * f32::from_bits(((ni + 127) as u32) << 23)
 }
 
 /// Logistic sigmoid on top of [`exp`].
@@ -30,7 +35,7 @@ pub fn sigmoid(x: f32) -> f32 {
 }
 
 /// `multiversion!(fn name(args) -> T { body })` defines `name`, which runs `body` compiled for
-/// AVX2+FMA when the CPU has them and the baseline build otherwise.
+/// AVX-512F, or AVX2+FMA, when the CPU has them and the baseline build otherwise.
 macro_rules! multiversion {
     ($(#[$m:meta])* $vis:vis fn $name:ident($($arg:ident : $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
         $(#[$m])*
@@ -39,8 +44,18 @@ macro_rules! multiversion {
             fn inner($($arg: $ty),*) $(-> $ret)? $body
             #[cfg(target_arch = "x86_64")]
             {
+                #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma")]
+                fn avx512($($arg: $ty),*) $(-> $ret)? { inner($($arg),*) }
                 #[target_feature(enable = "avx2,fma")]
                 fn avx2($($arg: $ty),*) $(-> $ret)? { inner($($arg),*) }
+                if std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx512vl")
+                    && std::arch::is_x86_feature_detected!("avx512dq")
+                    && std::arch::is_x86_feature_detected!("avx512bw")
+                {
+                    // SAFETY: the CPU supports the features `avx512` was compiled with.
+                    return unsafe { avx512($($arg),*) };
+                }
                 if std::arch::is_x86_feature_detected!("avx2")
                     && std::arch::is_x86_feature_detected!("fma")
                 {
@@ -66,7 +81,8 @@ mod tests {
             x += 0.013;
         }
         assert!(worst < 5e-7, "worst relative error {worst}");
-        assert_eq!(super::exp(-1000.0), (-87.0f32).exp());
+        assert_eq!(super::exp(-1000.0), super::exp(-87.0));
+        assert!(super::exp(f32::NAN).is_finite());
     }
 
     #[test]

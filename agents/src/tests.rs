@@ -50,6 +50,16 @@ fn batch(cfg: &AgentConfig, seed: u64) -> Batch {
     bt
 }
 
+/// Adds `delta` to the output-layer bias of `m` (every output shifts by `delta`).
+fn shift_out_bias(m: &crate::nn::Mlp, delta: f32) {
+    let mut th = m.theta().as_tensor().to_vec1::<f32>().unwrap();
+    let (_, r, _) = m.dims().segments()[5].clone();
+    th[r].iter_mut().for_each(|v| *v += delta);
+    m.theta()
+        .set(&Tensor::from_vec(th, m.dims().len(), &Device::Cpu).unwrap())
+        .unwrap();
+}
+
 #[test]
 fn every_parameter_of_every_network_of_every_method_gets_a_nonzero_gradient() {
     let mut cfgs: Vec<AgentConfig> = [
@@ -86,15 +96,12 @@ fn every_parameter_of_every_network_of_every_method_gets_a_nonzero_gradient() {
         let mut agent = Agent::new(&cfg).unwrap();
         let norms = agent.grad_norms(&batch(&cfg, 1)).unwrap();
         // Every trainable parameter is listed once (target networks are not trained).
-        let mut trainable = agent.nets.actor.vars().len();
-        trainable += agent
-            .nets
-            .critics
-            .iter()
-            .map(|c| c.vars().len())
-            .sum::<usize>();
-        trainable += agent.nets.grip.as_ref().map_or(0, |g| g.vars().len());
-        trainable += agent.nets.bc.as_ref().map_or(0, |g| g.vars().len());
+        // 10 blocks per MLP: w0, w1, w2, b2 and the two LayerNorms' (bias, gamma, beta).
+        let nets = 1
+            + agent.nets.critics.len()
+            + agent.nets.grip.is_some() as usize
+            + agent.nets.bc.is_some() as usize;
+        let trainable = nets * 10;
         let uses_alpha = !matches!(cfg.method, Method::Awac | Method::Sirius);
         assert_eq!(
             norms.len(),
@@ -145,8 +152,7 @@ fn critic_target_uses_the_target_networks() {
         .unwrap();
     // Shifting every target atom by +100 shifts y by gamma (1 - done) 100 ...
     for t in &agent.nets.critics_t {
-        let (_, bias) = t.vars().pop().unwrap();
-        bias.set(&(bias.as_tensor() + 100.0).unwrap()).unwrap();
+        shift_out_bias(t, 100.0);
     }
     agent.rng = rng0.clone();
     let y1 = agent
@@ -167,8 +173,7 @@ fn critic_target_uses_the_target_networks() {
     }
     // ... while changing the online critics changes nothing.
     for c in &agent.nets.critics {
-        let (_, bias) = c.vars().pop().unwrap();
-        bias.set(&(bias.as_tensor() - 55.0).unwrap()).unwrap();
+        shift_out_bias(c, -55.0);
     }
     agent.rng = rng0;
     let y2 = agent
