@@ -1,8 +1,12 @@
 //! `gains`: the one command line of the project.
 
-use anyhow::{Context, Result};
-use clap::{Args, Parser, Subcommand};
-use simhost::{EnvConfig, TaskId};
+mod inprocess;
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use simhost::{EnvConfig, RewardMode, TaskId};
 
 #[derive(Parser)]
 #[command(
@@ -19,6 +23,8 @@ struct Cli {
 enum Cmd {
     /// Run a task's built-in expert and report success, episode length and violations.
     Expert(ExpertArgs),
+    /// Train a method on a task (`--in-process`: env, agent and intervention rule in one process).
+    Train(TrainArgs),
     /// Benchmarks that print figures (`--json`: one JSON value as the last line).
     #[command(subcommand)]
     Bench(Bench),
@@ -39,10 +45,101 @@ struct ExpertArgs {
     json: bool,
 }
 
+#[derive(Clone, Copy, ValueEnum)]
+enum MethodArg {
+    Gains,
+    HilSerl,
+    Rlif,
+    Awac,
+    Sirius,
+    Ibrl,
+}
+
+impl From<MethodArg> for agents::Method {
+    fn from(m: MethodArg) -> Self {
+        match m {
+            MethodArg::Gains => agents::Method::Gains,
+            MethodArg::HilSerl => agents::Method::HilSerl,
+            MethodArg::Rlif => agents::Method::Rlif,
+            MethodArg::Awac => agents::Method::Awac,
+            MethodArg::Sirius => agents::Method::Sirius,
+            MethodArg::Ibrl => agents::Method::Ibrl,
+        }
+    }
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum RewardArg {
+    Sparse,
+    SparseTimePenalty,
+    Dense,
+}
+
+#[derive(Clone, Copy, ValueEnum, PartialEq)]
+enum OperatorArg {
+    /// No intervention.
+    None,
+    /// The expert takes over after `--patience` steps without progress, for `--hold` steps.
+    Rule,
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    /// Run everything in this process (the multi-process runtime is not built yet).
+    #[arg(long)]
+    in_process: bool,
+    #[arg(long, default_value = "pick-cube")]
+    task: TaskId,
+    #[arg(long, value_enum, default_value = "gains")]
+    method: MethodArg,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Environment steps.
+    #[arg(long, default_value_t = 20_000)]
+    steps: u64,
+    #[arg(long, value_enum, default_value = "sparse")]
+    reward: RewardArg,
+    #[arg(long, value_enum, default_value = "rule")]
+    operator: OperatorArg,
+    #[arg(long, default_value_t = 5)]
+    patience: u32,
+    #[arg(long, default_value_t = 10)]
+    hold: u32,
+    /// Stored steps before the first update.
+    #[arg(long, default_value_t = 500)]
+    warmup: u64,
+    /// Updates per environment step.
+    #[arg(long, default_value_t = 1)]
+    utd: u32,
+    #[arg(long, default_value_t = 1000)]
+    eval_every: u64,
+    #[arg(long, default_value_t = 20)]
+    eval_trials: u32,
+    /// Run directory (default runs/<task>-<method>-s<seed>).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    #[arg(long)]
+    json: bool,
+}
+
 #[derive(Subcommand)]
 enum Bench {
     /// Control steps/s (controller + bookkeeping + physics) against physics alone.
     Sim(BenchSimArgs),
+    /// One full GAINS update at batch 256 and one action decision, the PyTorch peer's shapes.
+    Learner(BenchLearnerArgs),
+}
+
+#[derive(Args)]
+struct BenchLearnerArgs {
+    /// Timed updates.
+    #[arg(long, default_value_t = 200)]
+    iters: usize,
+    /// Skip the RSS measurement with 100k transitions in each buffer.
+    #[arg(long)]
+    no_rss: bool,
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args)]
@@ -62,8 +159,95 @@ struct BenchSimArgs {
 fn main() -> Result<()> {
     match Cli::parse().cmd {
         Cmd::Expert(a) => expert(a),
+        Cmd::Train(a) => train(a),
         Cmd::Bench(Bench::Sim(a)) => bench_sim(a),
+        Cmd::Bench(Bench::Learner(a)) => bench_learner(a),
     }
+}
+
+fn train(a: TrainArgs) -> Result<()> {
+    if !a.in_process {
+        bail!(
+            "only `gains train --in-process` exists so far; the multi-process runtime is not built yet"
+        );
+    }
+    let method: agents::Method = a.method.into();
+    let out = a.out.unwrap_or_else(|| {
+        PathBuf::from(format!("runs/{}-{}-s{}", a.task, method.as_str(), a.seed))
+    });
+    let opt = inprocess::TrainOptions {
+        task: a.task,
+        method,
+        seed: a.seed,
+        steps: a.steps,
+        reward: match a.reward {
+            RewardArg::Sparse => RewardMode::Sparse,
+            RewardArg::SparseTimePenalty => RewardMode::SparseTimePenalty,
+            RewardArg::Dense => RewardMode::Dense,
+        },
+        intervention: (a.operator == OperatorArg::Rule).then_some(inprocess::InterventionRule {
+            patience: a.patience,
+            hold: a.hold,
+        }),
+        warmup: a.warmup,
+        utd: a.utd,
+        eval_every: a.eval_every.max(1),
+        eval_trials: a.eval_trials,
+        agent: inprocess::agent_config_for(a.task, method, a.seed)?,
+        out: out.clone(),
+    };
+    let report = inprocess::train(&opt, |p| {
+        println!(
+            "steps {:>6}  updates {:>6}  eval success {:>5.1} %  violations {:>5.1} %  len {:>5.1}  {:>6.0} s",
+            p.env_steps,
+            p.updates,
+            100.0 * p.success_rate,
+            100.0 * p.violation_rate,
+            p.mean_episode_len,
+            p.wall_s
+        );
+    })?;
+    println!(
+        "{} {} seed {}: {} env steps, {} updates, {} episodes, intervention ratio {:.3}, \
+         violations {}, final success {:.1} %, 90 % reached at {}, {:.0} s; run dir {}",
+        report.task,
+        report.method,
+        report.seed,
+        report.env_steps,
+        report.updates,
+        report.episodes,
+        report.intervention_ratio,
+        report.violations,
+        100.0 * report.final_success_rate,
+        report
+            .steps_to_90
+            .map_or("never".to_string(), |s| format!("{s} steps")),
+        report.wall_s,
+        out.display()
+    );
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    }
+    Ok(())
+}
+
+fn bench_learner(a: BenchLearnerArgs) -> Result<()> {
+    let mut opts = agents::bench::BenchOptions {
+        iters: a.iters,
+        ..Default::default()
+    };
+    if a.no_rss {
+        opts.rss_transitions = 0;
+    }
+    let dir = std::env::temp_dir().join(format!("gains-bench-learner-{}", std::process::id()));
+    let report = agents::bench::run_learner_bench(&opts, &dir);
+    let _ = std::fs::remove_dir_all(&dir);
+    let report = report?;
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    }
+    Ok(())
 }
 
 fn expert(a: ExpertArgs) -> Result<()> {

@@ -117,3 +117,29 @@ fn wrapper_refuses_a_deps_folder_without_the_library() {
         "{err}"
     );
 }
+
+#[test]
+fn in_process_training_runs_labels_interventions_and_checkpoints() {
+    let out = std::env::temp_dir().join(format!("gains-train-smoke-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let o = gains()
+        .args(["train", "--in-process", "--task", "pick-cube", "--steps", "60", "--warmup", "40"])
+        .args(["--eval-every", "60", "--eval-trials", "2", "--operator", "rule"])
+        .args(["--patience", "3", "--hold", "4", "--seed", "4", "--json", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v = last_json_line(&o.stdout);
+    assert_eq!(v["env_steps"], 60);
+    assert_eq!(v["updates"], 21); // one update per step from step 40 on
+    assert!(v["intervention_ratio"].as_f64().unwrap() > 0.0, "{v}");
+    assert_eq!(v["curve"].as_array().unwrap().len(), 1);
+    assert!(out.join("checkpoints/latest.safetensors").is_file());
+    let csv = std::fs::read_to_string(out.join("eval.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 2, "{csv}");
+    // The expert's steps went to the intervention buffer too (header + records).
+    let online = std::fs::metadata(out.join("buffers/online.buf")).unwrap().len();
+    assert!(online > 0);
+    let _ = std::fs::remove_dir_all(&out);
+}

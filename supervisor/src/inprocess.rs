@@ -1,0 +1,325 @@
+//! `gains train --in-process`: environment, agent and a simple intervention rule in one
+//! process, no IPC. For tests, debugging and comparisons with the multi-process runtime.
+//!
+//! Per environment step: the actor side acts (pessimistic exploration for GAINS) unless the
+//! rule has the expert in control; the transition is labelled (intervention, the step before
+//! an intervention, safety violation, success, gripper change) and stored; the learner side
+//! then runs `utd` updates once `warmup` steps are stored. Every `eval_every` steps the
+//! deterministic policy runs `eval_trials` episodes without intervention.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use agents::{Agent, AgentConfig, Batch, Method, Mode, ReplayBuffers, Transition, flags};
+use anyhow::{Context, Result, bail};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use simhost::{Env, EnvConfig, RewardMode, TaskId};
+
+/// The built-in "expert takes over when there is no progress" rule (HIL-RM protocol: the
+/// expert provides the action; the rule decides when).
+#[derive(Clone, Copy, Debug)]
+pub struct InterventionRule {
+    /// Steps without a new best dense reward before the expert takes over.
+    pub patience: u32,
+    /// Steps the expert keeps control.
+    pub hold: u32,
+}
+
+#[derive(Clone, Debug)]
+pub struct TrainOptions {
+    pub task: TaskId,
+    pub method: Method,
+    pub seed: u64,
+    pub steps: u64,
+    pub reward: RewardMode,
+    pub intervention: Option<InterventionRule>,
+    pub warmup: u64,
+    pub utd: u32,
+    pub eval_every: u64,
+    pub eval_trials: u32,
+    pub out: PathBuf,
+    pub agent: AgentConfig,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct EvalPoint {
+    pub env_steps: u64,
+    pub updates: u64,
+    pub success_rate: f64,
+    pub violation_rate: f64,
+    pub mean_episode_len: f64,
+    pub wall_s: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct TrainReport {
+    pub task: String,
+    pub method: String,
+    pub seed: u64,
+    pub env_steps: u64,
+    pub updates: u64,
+    pub episodes: u64,
+    pub intervention_ratio: f64,
+    pub violations: u64,
+    pub final_success_rate: f64,
+    /// First evaluation at or above 90 % success, if any.
+    pub steps_to_90: Option<u64>,
+    pub wall_s: f64,
+    pub curve: Vec<EvalPoint>,
+}
+
+/// Sizes the agent for the task: observation, continuous action, discrete component.
+pub fn agent_config_for(task: TaskId, method: Method, seed: u64) -> Result<AgentConfig> {
+    let env = Env::new(EnvConfig::new(task, 0)).context("building the task")?;
+    let spec = env.spec();
+    let mut cfg = AgentConfig {
+        method,
+        seed,
+        obs_dim: spec.obs_dim(),
+        act_dim: spec.action.continuous.len(),
+        gripper_actions: if spec.action.discrete.is_some() { 2 } else { 0 },
+        ..AgentConfig::default()
+    };
+    // Paper's hyper-parameter table: tau_th 0.5 for Pick-Cube / Straighten-Rope, 0.7 else.
+    cfg.tau_th = match task {
+        TaskId::PickCube | TaskId::StraightenRope => 0.5,
+        TaskId::OpenCabinet | TaskId::ArrangeBoxes => 0.7,
+    };
+    cfg.online_capacity = 200_000;
+    cfg.intervention_capacity = 200_000;
+    Ok(cfg)
+}
+
+fn to_env_action(d: &agents::Decision, out: &mut [f32]) {
+    let n = d.action.len();
+    for (o, a) in out[..n].iter_mut().zip(&d.action) {
+        // The tanh-squashed policy is in (-1, 1); guard the boundary against rounding.
+        *o = a.clamp(-1.0, 1.0);
+    }
+    if out.len() > n {
+        out[n] = d.gripper.unwrap_or(0) as f32;
+    }
+}
+
+fn evaluate(agent: &mut Agent, task: TaskId, seed: u64, trials: u32) -> Result<(f64, f64, f64)> {
+    let mut cfg = EnvConfig::new(task, seed);
+    cfg.reward = RewardMode::Sparse;
+    let mut env = Env::new(cfg)?;
+    let mut action = vec![0.0f32; env.spec().action.dim()];
+    let (mut succ, mut viol, mut len) = (0u32, 0u32, 0u64);
+    for _ in 0..trials {
+        let mut obs = env.reset().to_vec();
+        loop {
+            let d = agent.act(&obs, Mode::Eval)?;
+            to_env_action(&d, &mut action);
+            let o = env.step(&action)?;
+            obs.copy_from_slice(env.obs());
+            if o.terminated || o.truncated {
+                succ += u32::from(o.success);
+                viol += u32::from(o.violation.is_some());
+                len += u64::from(o.step);
+                break;
+            }
+        }
+    }
+    let n = f64::from(trials.max(1));
+    Ok((f64::from(succ) / n, f64::from(viol) / n, len as f64 / n))
+}
+
+/// A transition held back one step: whether the next step starts an intervention decides
+/// its PRE_INTERVENTION label.
+struct Pending {
+    obs: Vec<f32>,
+    action: Vec<f32>,
+    gripper: u32,
+    reward: f32,
+    done: bool,
+    next_obs: Vec<f32>,
+    flags: u32,
+}
+
+fn store(buffers: &mut ReplayBuffers, p: &Pending) -> Result<()> {
+    buffers.push(&Transition {
+        obs: &p.obs,
+        action: &p.action,
+        gripper: p.gripper,
+        reward: p.reward,
+        done: p.done,
+        next_obs: &p.next_obs,
+        flags: p.flags,
+    })?;
+    Ok(())
+}
+
+pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result<TrainReport> {
+    if opt.steps == 0 {
+        bail!("--steps must be positive");
+    }
+    std::fs::create_dir_all(&opt.out).with_context(|| format!("creating {}", opt.out.display()))?;
+    let mut env_cfg = EnvConfig::new(opt.task, opt.seed);
+    env_cfg.reward = opt.reward;
+    let mut env = Env::new(env_cfg)?;
+    let spec = *env.spec();
+    let n_cont = spec.action.continuous.len();
+    let mut agent = Agent::new(&opt.agent)?;
+    let buf_dir = opt.out.join("buffers");
+    // A fresh run: stale buffers from an earlier run in the same folder would mix in.
+    let _ = std::fs::remove_dir_all(&buf_dir);
+    let mut buffers = ReplayBuffers::open(&buf_dir, &opt.agent)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(opt.seed ^ 0x5EED);
+    let mut batch = Batch::default();
+    let mut action = vec![0.0f32; spec.action.dim()];
+    let mut metrics = std::fs::File::create(opt.out.join("eval.csv"))?;
+    writeln!(
+        metrics,
+        "env_steps,updates,success_rate,violation_rate,mean_episode_len,wall_s"
+    )?;
+
+    let start = Instant::now();
+    let (mut steps, mut updates, mut episodes, mut interv_steps, mut violations) =
+        (0u64, 0u64, 0u64, 0u64, 0u64);
+    let mut curve = Vec::new();
+    let mut pending: Option<Pending> = None;
+    while steps < opt.steps {
+        let mut obs = env.reset().to_vec();
+        episodes += 1;
+        let (mut best, mut since_best, mut segments, mut hold_left) = (f32::MIN, 0u32, 0u32, 0u32);
+        let mut last_discrete = 0.0f32;
+        loop {
+            // Intervention rule, decided before acting.
+            let mut intervening = hold_left > 0;
+            if let Some(rule) = opt.intervention.filter(|_| !intervening)
+                && since_best >= rule.patience
+                && segments < spec.n_interv
+            {
+                segments += 1;
+                hold_left = rule.hold;
+                since_best = 0;
+                intervening = true;
+            }
+            if let Some(mut p) = pending.take() {
+                if intervening && p.flags & flags::INTERVENTION == 0 && !p.done {
+                    p.flags |= flags::PRE_INTERVENTION;
+                }
+                store(&mut buffers, &p)?;
+            }
+            if intervening {
+                env.expert_action(&mut action);
+                hold_left -= 1;
+                interv_steps += 1;
+            } else {
+                let d = agent.act(&obs, Mode::Explore)?;
+                to_env_action(&d, &mut action);
+            }
+            let o = env.step(&action)?;
+            steps += 1;
+            agent.count_env_steps(1);
+            if o.dense_reward > best + 1e-3 {
+                best = o.dense_reward;
+                since_best = 0;
+            } else {
+                since_best += 1;
+            }
+            let mut f = 0;
+            if intervening {
+                f |= flags::INTERVENTION;
+            }
+            if o.success {
+                f |= flags::SUCCESS;
+            }
+            if o.violation.is_some() {
+                f |= flags::SAFETY_VIOLATION;
+                violations += 1;
+            }
+            let discrete = if spec.action.discrete.is_some() {
+                action[n_cont]
+            } else {
+                0.0
+            };
+            if discrete != last_discrete {
+                f |= flags::GRIPPER_CHANGED;
+            }
+            last_discrete = discrete;
+            pending = Some(Pending {
+                obs: obs.clone(),
+                action: action[..n_cont].to_vec(),
+                gripper: discrete as u32,
+                reward: o.reward,
+                done: o.terminated,
+                next_obs: env.obs().to_vec(),
+                flags: f,
+            });
+            obs.copy_from_slice(env.obs());
+
+            if steps >= opt.warmup {
+                for _ in 0..opt.utd {
+                    buffers.sample(&mut rng, opt.agent.batch_size, &mut batch)?;
+                    agent.update(&batch)?;
+                    updates += 1;
+                }
+            }
+            if steps % opt.eval_every == 0 || steps == opt.steps {
+                let (sr, vr, len) = evaluate(
+                    &mut agent,
+                    opt.task,
+                    opt.seed.wrapping_add(1_000_003),
+                    opt.eval_trials,
+                )?;
+                let p = EvalPoint {
+                    env_steps: steps,
+                    updates,
+                    success_rate: sr,
+                    violation_rate: vr,
+                    mean_episode_len: len,
+                    wall_s: start.elapsed().as_secs_f64(),
+                };
+                writeln!(
+                    metrics,
+                    "{},{},{:.4},{:.4},{:.2},{:.1}",
+                    p.env_steps,
+                    p.updates,
+                    p.success_rate,
+                    p.violation_rate,
+                    p.mean_episode_len,
+                    p.wall_s
+                )?;
+                progress(&p);
+                curve.push(p);
+            }
+            if o.terminated || o.truncated || steps >= opt.steps {
+                break;
+            }
+        }
+    }
+    if let Some(p) = pending.take() {
+        store(&mut buffers, &p)?;
+    }
+    save_checkpoint(&agent, &opt.out)?;
+    Ok(TrainReport {
+        task: opt.task.name().into(),
+        method: opt.method.as_str().into(),
+        seed: opt.seed,
+        env_steps: steps,
+        updates,
+        episodes,
+        intervention_ratio: interv_steps as f64 / steps as f64,
+        violations,
+        final_success_rate: curve.last().map_or(0.0, |p| p.success_rate),
+        steps_to_90: curve
+            .iter()
+            .find(|p| p.success_rate >= 0.9)
+            .map(|p| p.env_steps),
+        wall_s: start.elapsed().as_secs_f64(),
+        curve,
+    })
+}
+
+fn save_checkpoint(agent: &Agent, out: &Path) -> Result<()> {
+    let dir = out.join("checkpoints");
+    std::fs::create_dir_all(&dir)?;
+    agent.save(&dir.join("latest.safetensors"))?;
+    Ok(())
+}
