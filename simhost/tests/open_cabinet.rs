@@ -1,0 +1,171 @@
+//! Open-Cabinet: layout, success rule, dense reward, expert, determinism and the contact
+//! disturbance, with real physics.
+
+use mujoco_rs::prelude::MjtObjBase;
+use simhost::expert::run_expert;
+use simhost::task::{TaskId, TaskSpec};
+use simhost::tasks::open_cabinet::D_MAX;
+use simhost::{Env, EnvConfig, RewardMode};
+
+fn offset(spec: &TaskSpec, name: &str) -> usize {
+    spec.obs_offset(name).unwrap()
+}
+
+fn env(seed: u64) -> Env {
+    let mut cfg = EnvConfig::new(TaskId::OpenCabinet, seed);
+    cfg.reward = RewardMode::Dense;
+    Env::new(cfg).unwrap()
+}
+
+/// Puts the drawer at opening `d` (metres) by hand.
+fn set_drawer(e: &mut Env, d: f64) {
+    let sim = e.sim_mut();
+    let j = sim.id(MjtObjBase::mjOBJ_JOINT, "drawer").unwrap();
+    let adr = sim.joint_qpos_adr(j);
+    sim.data.qpos_mut()[adr] = d;
+    sim.forward();
+}
+
+#[test]
+fn layout_matches_the_paper_table() {
+    let e = env(0);
+    let spec = *e.spec();
+    assert_eq!(spec.paper_obs_dim(), 11); // p_tcp 3, q_tcp 4, g 1, d_door 3
+    assert_eq!(spec.obs_dim(), 17); // + p_handle 3, open_dir 3
+    assert_eq!(offset(&spec, "d_door"), 8);
+    assert_eq!(spec.action.dim(), 7);
+    assert_eq!((spec.episode_len, spec.n_interv, spec.n_noise), (50, 5, 5));
+}
+
+#[test]
+fn closed_drawer_is_no_success_and_an_opened_one_is() {
+    let mut e = env(1);
+    e.reset();
+    let spec = *e.spec();
+    let zero = [0.0f32; 7];
+    let o = e.step(&zero).unwrap();
+    assert!(!o.success && !o.terminated);
+    assert!(o.dense_reward < 0.35, "{o:?}");
+
+    // Nearly there is not enough.
+    set_drawer(&mut e, D_MAX - 0.01);
+    let o = e.step(&zero).unwrap();
+    assert!(!o.success, "{o:?}");
+
+    set_drawer(&mut e, D_MAX + 0.01);
+    let o = e.step(&zero).unwrap();
+    assert!(o.success && o.terminated, "{o:?}");
+    let d = offset(&spec, "d_door");
+    let obs = e.obs();
+    assert!((obs[d] as f64 - (D_MAX + 0.01)).abs() < 2e-3, "{obs:?}");
+    assert_eq!((obs[d], obs[d]), (obs[d + 1], obs[d + 2]));
+}
+
+#[test]
+fn dense_reward_rises_with_opening_and_with_reaching() {
+    let mut e = env(2);
+    e.reset();
+    let zero = [0.0f32; 7];
+    let mut last = -1.0;
+    for d in [0.0, 0.05, 0.1, 0.15, 0.2] {
+        set_drawer(&mut e, d);
+        let r = e.step(&zero).unwrap().dense_reward;
+        assert!(r > last, "d {d}: {r} after {last}");
+        last = r;
+    }
+
+    // Under the expert: reaching (<= 0.3) first, then opening (-> 1).
+    e.reset();
+    let mut a = [0.0f32; 7];
+    let mut dense = Vec::new();
+    let mut success = false;
+    for _ in 0..50 {
+        e.expert_action(&mut a);
+        let o = e.step(&a).unwrap();
+        dense.push(o.reward);
+        if o.terminated || o.truncated {
+            success = o.success;
+            break;
+        }
+    }
+    assert!(success, "{dense:?}");
+    assert!(dense[0] < 0.3, "{dense:?}");
+    assert!(*dense.last().unwrap() > 0.95, "{dense:?}");
+}
+
+#[test]
+fn expert_solves_a_fixed_set() {
+    let r = run_expert(EnvConfig::new(TaskId::OpenCabinet, 1234), 10).unwrap();
+    assert!(r.success_rate >= 0.9, "{r:?}");
+    assert_eq!(r.violations, 0);
+}
+
+#[test]
+fn same_seed_same_episodes() {
+    let run = |seed: u64| {
+        let mut e = Env::new(EnvConfig::new(TaskId::OpenCabinet, seed)).unwrap();
+        let mut a = [0.0f32; 7];
+        let mut trace = Vec::new();
+        for _ in 0..2 {
+            trace.extend_from_slice(e.reset());
+            for _ in 0..15 {
+                e.expert_action(&mut a);
+                e.step(&a).unwrap();
+                trace.extend_from_slice(e.obs());
+            }
+        }
+        trace
+    };
+    let (a, b) = (run(5), run(5));
+    assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
+    // Another seed places the cabinet elsewhere.
+    let spec = *env(0).spec();
+    let h = offset(&spec, "p_handle");
+    assert_ne!(a[h..h + 3], run(6)[h..h + 3]);
+}
+
+#[test]
+fn contact_disturbance_fires_in_both_forms_and_the_expert_recovers() {
+    let mut cfg = EnvConfig::new(TaskId::OpenCabinet, 99);
+    cfg.disturb = true;
+    let mut e = Env::new(cfg).unwrap();
+    let spec = *e.spec();
+    let (p, hd) = (offset(&spec, "p_tcp"), offset(&spec, "p_handle"));
+    let (mut forced, mut noisy, mut successes) = (0, 0, 0);
+    let mut a = [0.0f32; 7];
+    let episodes = 10;
+    for _ in 0..episodes {
+        e.reset();
+        let mut first = true;
+        loop {
+            e.expert_action(&mut a);
+            let before = e.obs().to_vec();
+            let o = e.step(&a).unwrap();
+            if o.disturbed && first {
+                first = false;
+                // Fires on contact: the gripper is at the cabinet, not at home.
+                let tcp = &before[p..p + 3];
+                let handle = &before[hd..hd + 3];
+                let dist: f32 = (0..3).map(|i| (tcp[i] - handle[i]).powi(2)).sum();
+                assert!(dist.sqrt() < 0.1, "fired away from the cabinet: {before:?}");
+                let applied = e.applied_action();
+                if applied[3..6] == [0.0; 3] && applied[6] == 0.0 {
+                    // Forced move: open, unit direction, upwards off the handle.
+                    let n: f32 = applied[..3].iter().map(|x| x * x).sum();
+                    assert!((n - 1.0).abs() < 1e-4 && applied[2] > 0.0, "{applied:?}");
+                    forced += 1;
+                } else {
+                    assert_ne!(applied, &a[..], "noise changed nothing");
+                    noisy += 1;
+                }
+            }
+            if o.terminated || o.truncated {
+                successes += u32::from(o.success);
+                break;
+            }
+        }
+        assert!(!first, "the disturbance never fired");
+    }
+    assert!(forced > 0 && noisy > 0, "forced {forced}, noisy {noisy}");
+    assert!(successes >= 8, "{successes}/{episodes}");
+}
