@@ -101,6 +101,31 @@ fn expert_solves_a_fixed_set() {
 }
 
 #[test]
+fn expert_takes_over_from_an_off_nominal_state() {
+    // Markovian: after a stranger's actions (arm moved and turned, gripper closed on nothing)
+    // and with the drawer already partly open, the expert still finishes the job.
+    let mut e = env(3);
+    let mut a = [0.0f32; 7];
+    for k in 0..3 {
+        e.reset();
+        set_drawer(&mut e, 0.04 * k as f64);
+        let stranger = [0.6, -0.5 + 0.5 * k as f32, 0.4, 0.5, -0.4, -0.6, 1.0];
+        for _ in 0..5 {
+            e.step(&stranger).unwrap();
+        }
+        let success = loop {
+            e.expert_action(&mut a);
+            let o = e.step(&a).unwrap();
+            assert!(o.violation.is_none(), "{o:?}");
+            if o.terminated || o.truncated {
+                break o.success;
+            }
+        };
+        assert!(success, "start {k}");
+    }
+}
+
+#[test]
 fn same_seed_same_episodes() {
     let run = |seed: u64| {
         let mut e = Env::new(EnvConfig::new(TaskId::OpenCabinet, seed)).unwrap();

@@ -38,8 +38,11 @@ use crate::task::{
 
 /// Cabinet frame: origin at the bottom of the front face, +x into the cabinet (away from the
 /// robot). The drawer joint's axis is -x, so its qpos is the opening displacement.
+///
+/// No noslip pass (unlike Pick-Cube): the finger behind the bar pulls by normal force, so
+/// slip hardly matters, and leaving it out makes a control step ~15 % cheaper.
 pub const SCENE: &str = r#"<mujoco model="open-cabinet">
-  <option timestep="0.002" noslip_iterations="5" noslip_tolerance="0"/>
+  <option timestep="0.002"/>
   <default>
     <default class="cab">
       <geom type="box" rgba="0.55 0.4 0.25 1" friction="0.6"/>
@@ -237,7 +240,7 @@ impl Task for OpenCabinet {
         let (a, b, h) = (e.dot(u), e.dot(bar), e.z);
         let over = a.abs() < 0.01 && b.abs() < 0.03;
         let near = over && h.abs() < 0.012;
-        // Closed on the bar (an empty close reaches ~1.0); loose bounds while pulling.
+        // Closed on the bar (g ~ 0.81 on it, ~1.0 on nothing); loose bounds while pulling.
         let holding = g > 0.3 && g < 0.95 && a.abs() < 0.025 && b.abs() < 0.04 && h.abs() < 0.025;
         let hover = handle + DVec3::Z * 0.04;
 
@@ -261,7 +264,9 @@ impl Task for OpenCabinet {
             (hover, 0.0)
         };
         let dp = (goal - tcp) / POS_STEP;
-        let dr = rot / ROT_STEP * 2.0;
+        // Limit the rotation by its norm, not per axis: a full turn about three axes at once
+        // drives the wrist past its velocity limit.
+        let dr = (rot / ROT_STEP * 2.0).clamp_length_max(1.0);
         for i in 0..3 {
             action[i] = (dp[i] as f32 * 1.5).clamp(-1.0, 1.0);
             action[i + 3] = (dr[i] as f32).clamp(-1.0, 1.0);
