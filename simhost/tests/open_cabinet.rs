@@ -127,26 +127,34 @@ fn expert_takes_over_from_an_off_nominal_state() {
 
 #[test]
 fn same_seed_same_episodes() {
-    let run = |seed: u64| {
-        let mut e = Env::new(EnvConfig::new(TaskId::OpenCabinet, seed)).unwrap();
+    let run = |seed: u64, disturb: bool| {
+        let mut cfg = EnvConfig::new(TaskId::OpenCabinet, seed);
+        cfg.disturb = disturb;
+        let mut e = Env::new(cfg).unwrap();
         let mut a = [0.0f32; 7];
         let mut trace = Vec::new();
         for _ in 0..2 {
             trace.extend_from_slice(e.reset());
-            for _ in 0..15 {
+            for _ in 0..50 {
                 e.expert_action(&mut a);
-                e.step(&a).unwrap();
+                let o = e.step(&a).unwrap();
                 trace.extend_from_slice(e.obs());
+                if o.terminated || o.truncated {
+                    break;
+                }
             }
         }
         trace
     };
-    let (a, b) = (run(5), run(5));
-    assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
+    for disturb in [false, true] {
+        let (a, b) = (run(5, disturb), run(5, disturb));
+        assert_eq!(a.len(), b.len());
+        assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
+    }
     // Another seed places the cabinet elsewhere.
     let spec = *env(0).spec();
     let h = offset(&spec, "p_handle");
-    assert_ne!(a[h..h + 3], run(6)[h..h + 3]);
+    assert_ne!(run(5, false)[h..h + 3], run(6, false)[h..h + 3]);
 }
 
 #[test]
