@@ -5,7 +5,8 @@
 //! robot, its front face (x ~ 0.66..0.72) facing the robot. Its top drawer slides on a damped
 //! joint toward the robot (range 0..0.25 m, so d_max is reachable). The handle is a horizontal
 //! bar along the drawer front, standing 8.5 cm off it so an open 2F-85 finger fits between bar
-//! and front. Reset draws the cabinet's x, y, height and yaw.
+//! and front. Reset draws the front face's x in [0.66, 0.72], y in [-0.08, 0.08], a height
+//! offset in [-0.01, 0.02] (handle at 0.08..0.11 m) and a yaw in [-0.25, 0.25] rad.
 //!
 //! Observation (17): paper state `p_tcp` (3), `q_tcp` (4, w x y z), `g` (1, measured finger
 //! closure, 0 open .. 1 closed), `d_door` (3, drawer displacement in metres, replicated x3),
@@ -21,6 +22,11 @@
 //! a robot geom and any cabinet, drawer or handle geom, N_noise steps of either Gaussian action
 //! noise or a forced move away from the handle with the gripper open (Env applies both; this
 //! task says what contact is and which way is away).
+//!
+//! Expert (Markovian, from the observation alone): turn the gripper a quarter turn so the
+//! fingers close across the bar, hover over the bar, descend once nearly turned, close, then
+//! pull along `open_dir`. Closed but not on the bar (a slip, a forced move): open, rise and
+//! start over.
 
 use std::f64::consts::FRAC_PI_2;
 
