@@ -186,7 +186,7 @@ pub trait Task: Send {
         false
     }
 
-    /// A unit direction (world frame, xy) that moves the TCP away from the task's contact
+    /// A unit direction (world frame) that moves the TCP away from the task's contact
     /// point: the Open-Cabinet forced move. Others return zero.
     fn away_direction(&self, _sim: &Sim) -> DVec3 {
         DVec3::ZERO
