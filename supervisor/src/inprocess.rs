@@ -11,7 +11,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use agents::{Agent, AgentConfig, Batch, Method, Mode, ReplayBuffers, Transition, flags};
+use agents::{Agent, AgentConfig, Batch, Method, Mode, Policy, ReplayBuffers, Transition, flags};
 use anyhow::{Context, Result, bail};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -40,6 +40,9 @@ pub struct TrainOptions {
     pub utd: u32,
     pub eval_every: u64,
     pub eval_trials: u32,
+    /// The acting policy takes the learner's weights every this many updates, as an
+    /// asynchronous actor would (a weight snapshot per step would dominate the run time).
+    pub sync_every: u64,
     pub out: PathBuf,
     pub agent: AgentConfig,
 }
@@ -104,7 +107,12 @@ fn to_env_action(d: &agents::Decision, out: &mut [f32]) {
     }
 }
 
-fn evaluate(agent: &mut Agent, task: TaskId, seed: u64, trials: u32) -> Result<(f64, f64, f64)> {
+fn snapshot_policy(agent: &Agent, seed: u64) -> Result<Policy> {
+    Ok(Policy::new(agent.config(), agent.weights()?, seed)?)
+}
+
+fn evaluate(agent: &Agent, task: TaskId, seed: u64, trials: u32) -> Result<(f64, f64, f64)> {
+    let mut policy = snapshot_policy(agent, seed)?;
     let mut cfg = EnvConfig::new(task, seed);
     cfg.reward = RewardMode::Sparse;
     let mut env = Env::new(cfg)?;
@@ -113,7 +121,7 @@ fn evaluate(agent: &mut Agent, task: TaskId, seed: u64, trials: u32) -> Result<(
     for _ in 0..trials {
         let mut obs = env.reset().to_vec();
         loop {
-            let d = agent.act(&obs, Mode::Eval)?;
+            let d = policy.act(&obs, Mode::Eval)?;
             to_env_action(&d, &mut action);
             let o = env.step(&action)?;
             obs.copy_from_slice(env.obs());
@@ -183,6 +191,8 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
         (0u64, 0u64, 0u64, 0u64, 0u64);
     let mut curve = Vec::new();
     let mut pending: Option<Pending> = None;
+    let mut policy = snapshot_policy(&agent, opt.seed)?;
+    let mut policy_version = 0u64;
     while steps < opt.steps {
         let mut obs = env.reset().to_vec();
         episodes += 1;
@@ -211,7 +221,11 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                 hold_left -= 1;
                 interv_steps += 1;
             } else {
-                let d = agent.act(&obs, Mode::Explore)?;
+                if updates >= policy_version + opt.sync_every {
+                    policy = snapshot_policy(&agent, opt.seed ^ updates)?;
+                    policy_version = updates;
+                }
+                let d = policy.act(&obs, Mode::Explore)?;
                 to_env_action(&d, &mut action);
             }
             let o = env.step(&action)?;

@@ -115,6 +115,9 @@ struct TrainArgs {
     eval_every: u64,
     #[arg(long, default_value_t = 20)]
     eval_trials: u32,
+    /// Updates between weight snapshots taken by the acting policy.
+    #[arg(long, default_value_t = 50)]
+    sync_every: u64,
     /// Run directory (default runs/<task>-<method>-s<seed>).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -193,6 +196,7 @@ fn train(a: TrainArgs) -> Result<()> {
         utd: a.utd,
         eval_every: a.eval_every.max(1),
         eval_trials: a.eval_trials,
+        sync_every: a.sync_every.max(1),
         agent: inprocess::agent_config_for(a.task, method, a.seed)?,
         out: out.clone(),
     };

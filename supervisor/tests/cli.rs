@@ -123,9 +123,34 @@ fn in_process_training_runs_labels_interventions_and_checkpoints() {
     let out = std::env::temp_dir().join(format!("gains-train-smoke-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&out);
     let o = gains()
-        .args(["train", "--in-process", "--task", "pick-cube", "--steps", "60", "--warmup", "40"])
-        .args(["--eval-every", "60", "--eval-trials", "2", "--operator", "rule"])
-        .args(["--patience", "3", "--hold", "4", "--seed", "4", "--json", "--out"])
+        .args([
+            "train",
+            "--in-process",
+            "--task",
+            "pick-cube",
+            "--steps",
+            "60",
+            "--warmup",
+            "40",
+        ])
+        .args([
+            "--eval-every",
+            "60",
+            "--eval-trials",
+            "2",
+            "--operator",
+            "rule",
+        ])
+        .args([
+            "--patience",
+            "3",
+            "--hold",
+            "4",
+            "--seed",
+            "4",
+            "--json",
+            "--out",
+        ])
         .arg(&out)
         .output()
         .unwrap();
@@ -139,7 +164,9 @@ fn in_process_training_runs_labels_interventions_and_checkpoints() {
     let csv = std::fs::read_to_string(out.join("eval.csv")).unwrap();
     assert_eq!(csv.lines().count(), 2, "{csv}");
     // The expert's steps went to the intervention buffer too (header + records).
-    let online = std::fs::metadata(out.join("buffers/online.buf")).unwrap().len();
+    let online = std::fs::metadata(out.join("buffers/online.buf"))
+        .unwrap()
+        .len();
     assert!(online > 0);
     let _ = std::fs::remove_dir_all(&out);
 }
