@@ -277,7 +277,7 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
             }
             if steps % opt.eval_every == 0 || steps == opt.steps {
                 let (sr, vr, len) = evaluate(
-                    &mut agent,
+                    &agent,
                     opt.task,
                     opt.seed.wrapping_add(1_000_003),
                     opt.eval_trials,
