@@ -45,27 +45,16 @@ struct ExpertArgs {
     json: bool,
 }
 
-#[derive(Clone, Copy, ValueEnum)]
-enum MethodArg {
-    Gains,
-    HilSerl,
-    Rlif,
-    Awac,
-    Sirius,
-    Ibrl,
-}
-
-impl From<MethodArg> for agents::Method {
-    fn from(m: MethodArg) -> Self {
-        match m {
-            MethodArg::Gains => agents::Method::Gains,
-            MethodArg::HilSerl => agents::Method::HilSerl,
-            MethodArg::Rlif => agents::Method::Rlif,
-            MethodArg::Awac => agents::Method::Awac,
-            MethodArg::Sirius => agents::Method::Sirius,
-            MethodArg::Ibrl => agents::Method::Ibrl,
-        }
-    }
+fn parse_method(s: &str) -> Result<agents::Method, String> {
+    use agents::Method::*;
+    let all = [Gains, HilSerl, Rlif, Awac, Sirius, Ibrl];
+    all.into_iter().find(|m| m.as_str() == s).ok_or_else(|| {
+        let names: Vec<_> = all.iter().map(|m| m.as_str()).collect();
+        format!(
+            "unknown method `{s}` (expected one of: {})",
+            names.join(", ")
+        )
+    })
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -90,8 +79,8 @@ struct TrainArgs {
     in_process: bool,
     #[arg(long, default_value = "pick-cube")]
     task: TaskId,
-    #[arg(long, value_enum, default_value = "gains")]
-    method: MethodArg,
+    #[arg(long, default_value = "gains", value_parser = parse_method)]
+    method: agents::Method,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Environment steps.
@@ -174,7 +163,7 @@ fn train(a: TrainArgs) -> Result<()> {
             "only `gains train --in-process` exists so far; the multi-process runtime is not built yet"
         );
     }
-    let method: agents::Method = a.method.into();
+    let method = a.method;
     let out = a.out.unwrap_or_else(|| {
         PathBuf::from(format!("runs/{}-{}-s{}", a.task, method.as_str(), a.seed))
     });

@@ -6,6 +6,20 @@ fn gains() -> Command {
     Command::new(env!("CARGO_BIN_EXE_gains"))
 }
 
+/// A fresh empty folder under the temp dir, unique to this test process.
+fn empty_dir(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("gains-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// Fails unless the command failed and its stderr names every one of `needles`.
+fn assert_fails_saying(out: &std::process::Output, needles: &[&str]) {
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(needles.iter().all(|n| err.contains(n)), "{err}");
+}
+
 fn last_json_line(stdout: &[u8]) -> serde_json::Value {
     let text = String::from_utf8_lossy(stdout);
     let line = text.lines().last().expect("some output");
@@ -75,47 +89,29 @@ fn unknown_task_is_a_clear_error() {
         .args(["expert", "--task", "fold-laundry"])
         .output()
         .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains("unknown task `fold-laundry`") && err.contains("pick-cube"),
-        "{err}"
-    );
+    assert_fails_saying(&out, &["unknown task `fold-laundry`", "pick-cube"]);
 }
 
 #[test]
 fn missing_assets_are_a_clear_error() {
-    let empty = std::env::temp_dir().join(format!("gains-empty-deps-{}", std::process::id()));
-    std::fs::create_dir_all(&empty).unwrap();
     let out = gains()
         .args(["expert", "--episodes", "1"])
-        .env("GAINS_DEPS_DIR", &empty)
+        .env("GAINS_DEPS_DIR", empty_dir("empty-deps"))
         .output()
         .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains("scripts/setup") && err.contains("panda.xml"),
-        "{err}"
-    );
+    assert_fails_saying(&out, &["scripts/setup", "panda.xml"]);
 }
 
 #[test]
 fn wrapper_refuses_a_deps_folder_without_the_library() {
-    let empty = std::env::temp_dir().join(format!("gains-empty-lib-{}", std::process::id()));
-    std::fs::create_dir_all(&empty).unwrap();
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../scripts/gains");
     let out = Command::new("bash")
         .args([script, "expert"])
-        .env("GAINS_DEPS_DIR", &empty)
+        .env("GAINS_DEPS_DIR", empty_dir("empty-lib"))
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains("libmujoco.so.3.17.0") && err.contains("scripts/setup"),
-        "{err}"
-    );
+    assert_fails_saying(&out, &["libmujoco.so.3.17.0", "scripts/setup"]);
 }
 
 #[test]
