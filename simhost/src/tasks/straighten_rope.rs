@@ -1,8 +1,353 @@
-//! Not yet built: being written.
+//! Straighten-Rope (draft).
 
-use crate::sim::{Sim, SimError};
-use crate::task::Task;
+use std::f64::consts::FRAC_PI_2;
+use std::fmt::Write as _;
+
+use glam::DVec3;
+use mujoco_rs::prelude::MjtObjBase;
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::safety::{SafetyLimits, Workspace};
+use crate::sim::{GeomOwner, PoseTarget, Sim, SimError};
+use crate::task::{
+    ActionSpec, DisturbanceKind, ObsField, POS_STEP, Reader, Task, TaskEval, TaskId, TaskSpec,
+    Writer, delta_target, field, privileged,
+};
+
+/// Rope segments (capsule bodies); the rope has `N_SEG + 1` nodes.
+pub const N_SEG: usize = 12;
+pub const N_NODES: usize = N_SEG + 1;
+pub const SEG_LEN: f64 = 0.03;
+pub const ROPE_LEN: f64 = SEG_LEN * N_SEG as f64;
+pub const ROPE_RADIUS: f64 = 0.01;
+/// The target line: x = X_LINE, along world y.
+pub const X_LINE: f64 = 0.5;
+
+pub const SUCCESS_DEV: f64 = 0.015;
+pub const SUCCESS_SPAN: f64 = 0.9;
+
+/// TCP heights of the discrete z action.
+pub const Z_LOW: f64 = 0.025;
+pub const Z_HIGH: f64 = 0.06;
+
+pub const SEG_MASS: f64 = 0.01;
+pub const BEND_FRICTIONLOSS: f64 = 0.004;
+pub const BEND_DAMPING: f64 = 0.002;
+
+pub fn scene() -> String {
+    let mut s = String::new();
+    s.push_str(
+        r#"<mujoco model="straighten-rope">
+  <option timestep="0.002" integrator="implicitfast"/>
+  <worldbody>
+    <geom name="floor" size="3 3 0.01" type="plane" friction="0.6"/>
+    <site name="line" type="box" pos="0.5 0 0.0005" size="0.003 0.25 0.0005" rgba="0 0.8 0 0.5"/>
+"#,
+    );
+    let geom = |s: &mut String, i: usize| {
+        let _ = writeln!(
+            s,
+            r#"<geom name="rope{i}" type="capsule" fromto="0 0 0 {SEG_LEN} 0 0" size="{ROPE_RADIUS}" mass="{SEG_MASS}" friction="0.6" contype="2" conaffinity="1" rgba="0.8 0.5 0.2 1"/>"#
+        );
+    };
+    let _ = writeln!(s, r#"<body name="rope0" pos="0.5 0 {ROPE_RADIUS}">"#);
+    s.push_str("<freejoint name=\"rope0\"/>\n");
+    geom(&mut s, 0);
+    for i in 1..N_SEG {
+        let _ = writeln!(s, r#"<body name="rope{i}" pos="{SEG_LEN} 0 0">"#);
+        let _ = writeln!(
+            s,
+            r#"<joint name="rope_bend{i}" type="hinge" axis="0 0 1" range="-1.2 1.2" damping="{BEND_DAMPING}" frictionloss="{BEND_FRICTIONLOSS}" armature="1e-5"/>"#
+        );
+        geom(&mut s, i);
+    }
+    let _ = writeln!(s, r#"<site name="rope_end" pos="{SEG_LEN} 0 0"/>"#);
+    for _ in 0..N_SEG {
+        s.push_str("</body>\n");
+    }
+    s.push_str("  </worldbody>\n</mujoco>\n");
+    s
+}
+
+const OBS: &[ObsField] = &[
+    field("p_tcp", 3),
+    field("q_tcp", 4),
+    privileged("rope_xy", 2 * N_NODES),
+];
+
+pub const SPEC: TaskSpec = TaskSpec {
+    id: TaskId::StraightenRope,
+    episode_len: 70,
+    n_interv: 10,
+    n_noise: 2,
+    obs: OBS,
+    action: ActionSpec {
+        continuous: &["dx", "dy"],
+        discrete: Some("z"),
+    },
+    safety: SafetyLimits {
+        workspace: Workspace {
+            min: [0.25, -0.35, 0.0],
+            max: [0.8, 0.35, 0.3],
+        },
+        joint_vel_fraction: 1.0,
+        tcp_speed_max: 1.0,
+    },
+};
+
+const BOUNDS: ([f64; 3], [f64; 3]) = ([0.2, -0.4, 0.005], [0.85, 0.4, 0.35]);
 
 pub fn build() -> Result<(Sim, Box<dyn Task>), SimError> {
-    Err(SimError::NotBuilt("straighten-rope"))
+    let sim = Sim::from_scene("straighten-rope", &scene())?;
+    let task = StraightenRope::new(&sim)?;
+    Ok((sim, Box::new(task)))
+}
+
+pub struct StraightenRope {
+    bodies: [usize; N_SEG],
+    end_site: usize,
+    root_qpos: usize,
+    bend_qpos: [usize; N_SEG],
+    is_rope_geom: Vec<bool>,
+    d_prev: f64,
+}
+
+impl StraightenRope {
+    pub fn new(sim: &Sim) -> Result<Self, SimError> {
+        let mut bodies = [0; N_SEG];
+        let mut bend_qpos = [0; N_SEG];
+        let ngeom = sim.model.ffi().ngeom as usize;
+        let mut is_rope_geom = vec![false; ngeom];
+        for i in 0..N_SEG {
+            bodies[i] = sim.id(MjtObjBase::mjOBJ_BODY, &format!("rope{i}"))?;
+            is_rope_geom[sim.id(MjtObjBase::mjOBJ_GEOM, &format!("rope{i}"))?] = true;
+            if i > 0 {
+                let j = sim.id(MjtObjBase::mjOBJ_JOINT, &format!("rope_bend{i}"))?;
+                bend_qpos[i] = sim.joint_qpos_adr(j);
+            }
+        }
+        let root = sim.id(MjtObjBase::mjOBJ_JOINT, "rope0")?;
+        Ok(Self {
+            bodies,
+            end_site: sim.id(MjtObjBase::mjOBJ_SITE, "rope_end")?,
+            root_qpos: sim.joint_qpos_adr(root),
+            bend_qpos,
+            is_rope_geom,
+            d_prev: 0.0,
+        })
+    }
+
+    /// World positions of the rope's nodes (segment joints plus the free end).
+    pub fn nodes(&self, sim: &Sim) -> [DVec3; N_NODES] {
+        let mut out = [DVec3::ZERO; N_NODES];
+        for (o, &b) in out.iter_mut().zip(&self.bodies) {
+            *o = sim.body_pos(b);
+        }
+        out[N_SEG] = DVec3::from_array(sim.data.site_xpos()[self.end_site]);
+        out
+    }
+}
+
+/// Mean |x - X_LINE| over the nodes, and the end-to-end span (xy).
+pub fn shape_metrics(xy: impl Fn(usize) -> (f64, f64)) -> (f64, f64) {
+    let mut dev = 0.0;
+    for k in 0..N_NODES {
+        dev += (xy(k).0 - X_LINE).abs();
+    }
+    let (a, b) = (xy(0), xy(N_SEG));
+    let span = ((a.0 - b.0).powi(2) + (a.1 - b.1).powi(2)).sqrt();
+    (dev / N_NODES as f64, span)
+}
+
+/// Segment headings of a reset shape.
+fn headings(rng: &mut ChaCha8Rng) -> [f64; N_SEG] {
+    let yaw = FRAC_PI_2 + rng.random_range(-0.35..0.35);
+    let amp = rng.random_range(0.2..0.6);
+    let freq = rng.random_range(0.5..1.3);
+    let phase = rng.random_range(0.0..std::f64::consts::TAU);
+    let mut h = [0.0; N_SEG];
+    for (k, hk) in h.iter_mut().enumerate() {
+        let s = (k as f64 + 0.5) / N_SEG as f64;
+        *hk = yaw + amp * (std::f64::consts::TAU * freq * s + phase).sin();
+    }
+    h
+}
+
+fn span_of(h: &[f64; N_SEG]) -> f64 {
+    let (x, y) = h
+        .iter()
+        .fold((0.0, 0.0), |(x, y), a| (x + a.cos(), y + a.sin()));
+    SEG_LEN * (x * x + y * y).sqrt()
+}
+
+impl Task for StraightenRope {
+    fn spec(&self) -> &TaskSpec {
+        &SPEC
+    }
+
+    fn reset(&mut self, sim: &mut Sim, rng: &mut ChaCha8Rng) {
+        let mut h = headings(rng);
+        // Flatten the bend until the span is at least ~0.92 L (pushing cannot pull ends apart).
+        let mean = h.iter().sum::<f64>() / N_SEG as f64;
+        for _ in 0..8 {
+            if span_of(&h) >= 0.93 * ROPE_LEN {
+                break;
+            }
+            for a in &mut h {
+                *a = mean + 0.7 * (*a - mean);
+            }
+        }
+        let sign = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
+        let offset = sign * rng.random_range(0.03..0.07);
+        let y_off = rng.random_range(-0.03..0.03);
+        // Nodes relative to node 0, then shifted so the node centroid sits at the offset.
+        let mut pts = [(0.0, 0.0); N_NODES];
+        for k in 0..N_SEG {
+            pts[k + 1] = (
+                pts[k].0 + SEG_LEN * h[k].cos(),
+                pts[k].1 + SEG_LEN * h[k].sin(),
+            );
+        }
+        let cx = pts.iter().map(|p| p.0).sum::<f64>() / N_NODES as f64;
+        let cy = pts.iter().map(|p| p.1).sum::<f64>() / N_NODES as f64;
+        let root = DVec3::new(X_LINE + offset - cx, y_off - cy, ROPE_RADIUS);
+        let q = sim.data.qpos_mut();
+        let a = self.root_qpos;
+        q[a..a + 3].copy_from_slice(&root.to_array());
+        let half = 0.5 * h[0];
+        q[a + 3..a + 7].copy_from_slice(&[half.cos(), 0.0, 0.0, half.sin()]);
+        for k in 1..N_SEG {
+            q[self.bend_qpos[k]] = h[k] - h[k - 1];
+        }
+        sim.forward();
+        let nodes = self.nodes(sim);
+        self.d_prev = shape_metrics(|k| (nodes[k].x, nodes[k].y)).0;
+    }
+
+    fn command(&self, sim: &Sim, a: &[f32]) -> PoseTarget {
+        let z = if a[2] >= 0.5 { Z_HIGH } else { Z_LOW };
+        let dz = (z - sim.tcp_pos().z) / POS_STEP;
+        let dpos = DVec3::new(a[0] as f64, a[1] as f64, dz);
+        delta_target(sim, dpos, None, 1.0, &BOUNDS)
+    }
+
+    fn observe(&self, sim: &Sim, obs: &mut [f32]) {
+        let mut w = Writer::new(obs);
+        w.extend(sim.tcp_pos().to_array());
+        w.quat(sim.tcp_quat());
+        for n in self.nodes(sim) {
+            w.extend([n.x, n.y]);
+        }
+    }
+
+    fn evaluate(&mut self, sim: &Sim) -> TaskEval {
+        let nodes = self.nodes(sim);
+        let (dev, span) = shape_metrics(|k| (nodes[k].x, nodes[k].y));
+        let dense = (50.0 * (self.d_prev - dev)).clamp(0.0, 1.0);
+        self.d_prev = dev;
+        TaskEval {
+            success: dev <= SUCCESS_DEV && span >= SUCCESS_SPAN * ROPE_LEN,
+            dense_reward: dense,
+        }
+    }
+
+    fn expert(&self, obs: &[f32], action: &mut [f32]) {
+        let o = Reader::new(obs, &SPEC);
+        let tcp = o.vec3("p_tcp");
+        let xy = o.slice("rope_xy");
+        let mut nodes = [(0.0, 0.0); N_NODES];
+        for (k, n) in nodes.iter_mut().enumerate() {
+            *n = (xy[2 * k] as f64, xy[2 * k + 1] as f64);
+        }
+        let (goal, z) = expert_goal(tcp, &nodes);
+        let dx = ((goal.0 - tcp.x) / POS_STEP * EXPERT_GAIN).clamp(-1.0, 1.0);
+        let dy = ((goal.1 - tcp.y) / POS_STEP * EXPERT_GAIN).clamp(-1.0, 1.0);
+        action[0] = dx as f32;
+        action[1] = dy as f32;
+        action[2] = z;
+    }
+
+    fn disturbance(&self) -> DisturbanceKind {
+        DisturbanceKind::RopeContact
+    }
+
+    fn disturbance_contact(&self, sim: &Sim) -> bool {
+        let rope = |g: usize| self.is_rope_geom.get(g).copied().unwrap_or(false);
+        let robot = |g: usize| sim.geom_owner(g) != GeomOwner::World;
+        sim.in_contact(robot, rope)
+    }
+}
+
+/// Half-extent of the closed fingertips along world x (pad width).
+pub const FINGER_HALF: f64 = 0.011;
+const EXPERT_GAIN: f64 = 1.5;
+/// Node deviation below which a node needs no push.
+const TOL: f64 = 0.006;
+/// Lateral reach (y) within which a node counts as in front of the fingertips.
+const REACH_Y: f64 = 0.02;
+
+fn seg_dist(p: (f64, f64), a: (f64, f64), b: (f64, f64)) -> f64 {
+    let (vx, vy) = (b.0 - a.0, b.1 - a.1);
+    let (wx, wy) = (p.0 - a.0, p.1 - a.1);
+    let l2 = vx * vx + vy * vy;
+    let t = if l2 > 1e-12 { ((wx * vx + wy * vy) / l2).clamp(0.0, 1.0) } else { 0.0 };
+    let (dx, dy) = (wx - t * vx, wy - t * vy);
+    (dx * dx + dy * dy).sqrt()
+}
+
+fn rope_dist(p: (f64, f64), nodes: &[(f64, f64); N_NODES]) -> f64 {
+    (0..N_SEG)
+        .map(|k| seg_dist(p, nodes[k], nodes[k + 1]))
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// The expert's xy goal and discrete z (0 lowered, 1 raised) for this observation.
+fn expert_goal(tcp: DVec3, nodes: &[(f64, f64); N_NODES]) -> ((f64, f64), f32) {
+    let lowered = tcp.z < Z_LOW + 0.008;
+    let raised = tcp.z > Z_HIGH - 0.01;
+    let contact_x = ROPE_RADIUS + FINGER_HALF;
+    // Continue a push: a deviating node lies between the fingertips and the line.
+    if lowered {
+        let s = (tcp.x - X_LINE).signum();
+        let mut worst: Option<(f64, f64)> = None;
+        for &(x, y) in nodes {
+            let e = s * (x - X_LINE);
+            let ahead = s * (tcp.x - x) > 0.0;
+            if ahead && (y - tcp.y).abs() < REACH_Y && e > TOL {
+                if worst.is_none_or(|w| e > w.0) {
+                    worst = Some((e, y));
+                }
+            }
+        }
+        if let Some((_, y)) = worst {
+            return ((X_LINE + s * contact_x, 0.5 * (y + tcp.y)), 0.0);
+        }
+    }
+    // Next node: the one furthest from the line.
+    let (j, _) = nodes
+        .iter()
+        .enumerate()
+        .map(|(k, n)| (k, (n.0 - X_LINE).abs()))
+        .fold((0, -1.0), |b, c| if c.1 > b.1 { c } else { b });
+    let (xj, yj) = nodes[j];
+    let s = (xj - X_LINE).signum();
+    // Approach point beyond the node, clear of every segment.
+    let mut start = (xj + s * (contact_x + 0.012), yj);
+    for c in [0.02, 0.03, 0.045] {
+        start = (xj + s * (contact_x + c), yj);
+        if rope_dist(start, nodes) > contact_x + 0.006 {
+            break;
+        }
+    }
+    let d = ((tcp.x - start.0).powi(2) + (tcp.y - start.1).powi(2)).sqrt();
+    if d < 0.008 {
+        // Over the approach point: lower.
+        (start, 0.0)
+    } else if !raised {
+        // Rise in place before travelling so the fingertips never drag the rope.
+        ((tcp.x, tcp.y), 1.0)
+    } else {
+        (start, 1.0)
+    }
 }
