@@ -275,12 +275,27 @@ impl Task for StraightenRope {
     fn disturbance_contact(&self, sim: &Sim) -> bool {
         let rope = |g: usize| self.is_rope_geom.get(g).copied().unwrap_or(false);
         let robot = |g: usize| sim.geom_owner(g) != GeomOwner::World;
-        sim.in_contact(robot, rope)
+        if sim.in_contact(robot, rope) {
+            return true;
+        }
+        // A light rope pushed by the fingertips often separates by the end of a control
+        // step, so also count fingertips within TOUCH_SLACK of it.
+        let tcp = sim.tcp_pos();
+        if tcp.z - TIP_BELOW_TCP > 2.0 * ROPE_RADIUS + TOUCH_SLACK {
+            return false;
+        }
+        let nodes = self.nodes(sim).map(|n| (n.x, n.y));
+        rope_dist((tcp.x, tcp.y), &nodes) < ROPE_RADIUS + FINGER_HALF + TOUCH_SLACK
     }
 }
 
 /// Half-extent of the closed fingertips along world x (pad width).
 pub const FINGER_HALF: f64 = 0.011;
+/// Fingertip-to-rope gap that still counts as touching for the disturbance trigger.
+pub const TOUCH_SLACK: f64 = 0.003;
+/// How far the closed fingertips reach below the TCP (measured: they touch the floor at
+/// TCP z = 0.0175).
+pub const TIP_BELOW_TCP: f64 = 0.0175;
 const EXPERT_GAIN: f64 = 1.5;
 /// Node deviation below which a node needs no push.
 const TOL: f64 = 0.006;
@@ -291,7 +306,11 @@ fn seg_dist(p: (f64, f64), a: (f64, f64), b: (f64, f64)) -> f64 {
     let (vx, vy) = (b.0 - a.0, b.1 - a.1);
     let (wx, wy) = (p.0 - a.0, p.1 - a.1);
     let l2 = vx * vx + vy * vy;
-    let t = if l2 > 1e-12 { ((wx * vx + wy * vy) / l2).clamp(0.0, 1.0) } else { 0.0 };
+    let t = if l2 > 1e-12 {
+        ((wx * vx + wy * vy) / l2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
     let (dx, dy) = (wx - t * vx, wy - t * vy);
     (dx * dx + dy * dy).sqrt()
 }
@@ -305,31 +324,35 @@ fn rope_dist(p: (f64, f64), nodes: &[(f64, f64); N_NODES]) -> f64 {
 /// The expert's xy goal and discrete z (0 lowered, 1 raised) for this observation.
 fn expert_goal(tcp: DVec3, nodes: &[(f64, f64); N_NODES]) -> ((f64, f64), f32) {
     let lowered = tcp.z < Z_LOW + 0.008;
-    let raised = tcp.z > Z_HIGH - 0.01;
+    // Fingertips clear of the rope's top: safe to travel.
+    let clear = tcp.z > 2.0 * ROPE_RADIUS + TIP_BELOW_TCP + 0.006;
     let contact_x = ROPE_RADIUS + FINGER_HALF;
-    // Continue a push: a deviating node lies between the fingertips and the line.
+    // Continue a push: a deviating node lies between the fingertips and the line. Pure x
+    // motion: following the node along y would drag the rope lengthwise and bunch it.
     if lowered {
         let s = (tcp.x - X_LINE).signum();
-        let mut worst: Option<(f64, f64)> = None;
-        for &(x, y) in nodes {
-            let e = s * (x - X_LINE);
-            let ahead = s * (tcp.x - x) > 0.0;
-            if ahead && (y - tcp.y).abs() < REACH_Y && e > TOL {
-                if worst.is_none_or(|w| e > w.0) {
-                    worst = Some((e, y));
-                }
-            }
-        }
-        if let Some((_, y)) = worst {
-            return ((X_LINE + s * contact_x, 0.5 * (y + tcp.y)), 0.0);
+        let ahead = nodes.iter().any(|&(x, y)| {
+            s * (tcp.x - x) > 0.0 && (y - tcp.y).abs() < REACH_Y && s * (x - X_LINE) > TOL
+        });
+        if ahead {
+            return ((X_LINE + s * contact_x, tcp.y), 0.0);
         }
     }
-    // Next node: the one furthest from the line.
-    let (j, _) = nodes
-        .iter()
-        .enumerate()
-        .map(|(k, n)| (k, (n.0 - X_LINE).abs()))
-        .fold((0, -1.0), |b, c| if c.1 > b.1 { c } else { b });
+    // Next node: the largest deviation smoothed over its same-side neighbours, so a long
+    // off-line stretch is pushed in its middle rather than at its tip.
+    let e: Vec<f64> = nodes.iter().map(|n| n.0 - X_LINE).collect();
+    let score = |k: usize| {
+        let lo = k.saturating_sub(2);
+        let hi = (k + 2).min(N_SEG);
+        let same: f64 = (lo..=hi)
+            .filter(|&i| e[i] * e[k] > 0.0)
+            .map(|i| e[i].abs())
+            .sum();
+        e[k].abs() + 0.25 * same
+    };
+    let j = (0..N_NODES)
+        .max_by(|&a, &b| score(a).total_cmp(&score(b)))
+        .unwrap_or(0);
     let (xj, yj) = nodes[j];
     let s = (xj - X_LINE).signum();
     // Approach point beyond the node, clear of every segment.
@@ -341,10 +364,10 @@ fn expert_goal(tcp: DVec3, nodes: &[(f64, f64); N_NODES]) -> ((f64, f64), f32) {
         }
     }
     let d = ((tcp.x - start.0).powi(2) + (tcp.y - start.1).powi(2)).sqrt();
-    if d < 0.008 {
-        // Over the approach point: lower.
+    if d < 0.015 {
+        // Near the approach point: lower while the last few millimetres close.
         (start, 0.0)
-    } else if !raised {
+    } else if !clear {
         // Rise in place before travelling so the fingertips never drag the rope.
         ((tcp.x, tcp.y), 1.0)
     } else {
