@@ -1,4 +1,50 @@
-//! Straighten-Rope (draft).
+//! Straighten-Rope (paper Tab. "Straighten-Rope"): push a rope lying on the table straight
+//! along a fixed target line. Episode 70 steps, N_interv 10, N_noise 2.
+//!
+//! Rope: 12 capsules (3 cm long, 1 cm radius, 10 g each: L = 0.36 m, 0.12 kg) chained by
+//! hinges about the vertical, under a free-joint root. The hinges have Coulomb friction
+//! (`frictionloss`) and damping but no stiffness, so the rope is plastic: it keeps the shape
+//! it is pushed into, and a push drags two or three neighbouring segments along (a soft
+//! wire rather than a string). The chain is planar (no vertical hinges: with them the capsules
+//! rolled under a push and the rope crept afterwards); the free root still lets the whole
+//! rope tilt or lift. Rope self-collision is off. About 2x Pick-Cube's step cost (see the
+//! report in the tests' docs); a MuJoCo `cable` would need the elasticity plugin.
+//!
+//! Target line: x = [`X_LINE`] (0.5 m), along world y. Reset: a smooth random bend (heading
+//! `yaw + a sin(2 pi f s + phi)`, flattened until the end-to-end span is >= 0.93 L, since
+//! pushing cannot pull the ends apart), the rope turned by up to 0.35 rad from the line and
+//! its node centroid offset 3-7 cm to either side of it (so it never starts solved) and
+//! +-3 cm along it; all from the episode rng.
+//!
+//! Observation (33): paper state `p_tcp` (3), `q_tcp` (4, w x y z), then privileged
+//! `rope_xy` (26: x, y of the 13 rope nodes, the 11 segment joints plus both ends, from one
+//! end to the other). Action (3): `dx`, `dy` in [-1, 1] (TCP xy delta, [`POS_STEP`] m per
+//! unit), then discrete `z` in {0, 1}: 0 = lowered (TCP at [`Z_LOW`], fingertips 7.5 mm above
+//! the table, below the rope's centre line: pushing height), 1 = raised (TCP at [`Z_HIGH`],
+//! fingertips 2.2 cm above the rope's top: travel height). The z component is an absolute
+//! height target, not a delta. Gripper always closed, pointing straight down.
+//!
+//! Success: mean node deviation |x - X_LINE| at most [`SUCCESS_DEV`] (1.5 cm) AND an
+//! end-to-end span of at least [`SUCCESS_SPAN`] L (a bunched rope on the line is not
+//! straight).
+//!
+//! Dense reward (appendix "Built-in Expert Model"): r_t = clip(50 (d_{t-1} - d_t), 0, 1),
+//! d_t the mean node deviation from the line.
+//!
+//! Disturbance ([`DisturbanceKind::RopeContact`]): from the first step at which the robot
+//! touches the rope (a contact, or the fingertips within [`TOUCH_SLACK`] of it: a pushed
+//! rope often separates by the end of a control step), `Env` doubles `dx`, `dy` for N_noise
+//! steps and in half of the episodes inverts `z`.
+//!
+//! Lowering onto the rope does not wedge: the fingertips rest on it (TCP ~3.7 cm), drag it
+//! along when moved and squeeze it out sideways within a few steps; raising frees them.
+//!
+//! Expert (Markovian, from the observation alone): if lowered with an off-line node
+//! between the fingertips and the line, push straight toward the line (x only: following
+//! the node along y drags the rope lengthwise and bunches it). Otherwise pick the node with
+//! the largest deviation smoothed over its same-side neighbours (a long off-line stretch is
+//! pushed in its middle), raise, travel to a point beyond it (away from the line, clear of
+//! every segment), lower and push.
 
 use std::f64::consts::FRAC_PI_2;
 use std::fmt::Write as _;
@@ -24,17 +70,22 @@ pub const ROPE_RADIUS: f64 = 0.01;
 /// The target line: x = X_LINE, along world y.
 pub const X_LINE: f64 = 0.5;
 
+/// Success: mean node deviation from the line at most this (m) ...
 pub const SUCCESS_DEV: f64 = 0.015;
+/// ... and end-to-end span at least this fraction of the rope length.
 pub const SUCCESS_SPAN: f64 = 0.9;
 
-/// TCP heights of the discrete z action.
+/// TCP heights of the discrete z action (0: pushing, 1: travel).
 pub const Z_LOW: f64 = 0.025;
 pub const Z_HIGH: f64 = 0.06;
 
 pub const SEG_MASS: f64 = 0.01;
+/// Bending friction (N m) per joint: about the floor-friction torque of two segments, so a
+/// push bends the rope locally instead of sliding it whole.
 pub const BEND_FRICTIONLOSS: f64 = 0.004;
 pub const BEND_DAMPING: f64 = 0.002;
 
+/// The MJCF scene: floor, line marker and the rope (nested bodies, generated).
 pub fn scene() -> String {
     let mut s = String::new();
     s.push_str(
@@ -42,8 +93,12 @@ pub fn scene() -> String {
   <option timestep="0.002" integrator="implicitfast"/>
   <worldbody>
     <geom name="floor" size="3 3 0.01" type="plane" friction="0.6"/>
-    <site name="line" type="box" pos="0.5 0 0.0005" size="0.003 0.25 0.0005" rgba="0 0.8 0 0.5"/>
 "#,
+    );
+    // The target line, drawn only (sites do not collide).
+    let _ = writeln!(
+        s,
+        r#"<site name="line" type="box" pos="{X_LINE} 0 0.0005" size="0.003 0.25 0.0005" rgba="0 0.8 0 0.5"/>"#
     );
     let geom = |s: &mut String, i: usize| {
         let _ = writeln!(
@@ -51,7 +106,7 @@ pub fn scene() -> String {
             r#"<geom name="rope{i}" type="capsule" fromto="0 0 0 {SEG_LEN} 0 0" size="{ROPE_RADIUS}" mass="{SEG_MASS}" friction="0.6" contype="2" conaffinity="1" rgba="0.8 0.5 0.2 1"/>"#
         );
     };
-    let _ = writeln!(s, r#"<body name="rope0" pos="0.5 0 {ROPE_RADIUS}">"#);
+    let _ = writeln!(s, r#"<body name="rope0" pos="{X_LINE} 0 {ROPE_RADIUS}">"#);
     s.push_str("<freejoint name=\"rope0\"/>\n");
     geom(&mut s, 0);
     for i in 1..N_SEG {
@@ -188,7 +243,7 @@ impl Task for StraightenRope {
 
     fn reset(&mut self, sim: &mut Sim, rng: &mut ChaCha8Rng) {
         let mut h = headings(rng);
-        // Flatten the bend until the span is at least ~0.92 L (pushing cannot pull ends apart).
+        // Flatten the bend until the span is >= 0.93 L (pushing cannot pull the ends apart).
         let mean = h.iter().sum::<f64>() / N_SEG as f64;
         for _ in 0..8 {
             if span_of(&h) >= 0.93 * ROPE_LEN {
@@ -340,7 +395,7 @@ fn expert_goal(tcp: DVec3, nodes: &[(f64, f64); N_NODES]) -> ((f64, f64), f32) {
     }
     // Next node: the largest deviation smoothed over its same-side neighbours, so a long
     // off-line stretch is pushed in its middle rather than at its tip.
-    let e: Vec<f64> = nodes.iter().map(|n| n.0 - X_LINE).collect();
+    let e = nodes.map(|n| n.0 - X_LINE);
     let score = |k: usize| {
         let lo = k.saturating_sub(2);
         let hi = (k + 2).min(N_SEG);
@@ -356,13 +411,11 @@ fn expert_goal(tcp: DVec3, nodes: &[(f64, f64); N_NODES]) -> ((f64, f64), f32) {
     let (xj, yj) = nodes[j];
     let s = (xj - X_LINE).signum();
     // Approach point beyond the node, clear of every segment.
-    let mut start = (xj + s * (contact_x + 0.012), yj);
-    for c in [0.02, 0.03, 0.045] {
-        start = (xj + s * (contact_x + c), yj);
-        if rope_dist(start, nodes) > contact_x + 0.006 {
-            break;
-        }
-    }
+    let start = [0.02, 0.03, 0.045]
+        .map(|c| (xj + s * (contact_x + c), yj))
+        .into_iter()
+        .find(|&p| rope_dist(p, nodes) > contact_x + 0.006)
+        .unwrap_or((xj + s * (contact_x + 0.045), yj));
     let d = ((tcp.x - start.0).powi(2) + (tcp.y - start.1).powi(2)).sqrt();
     if d < 0.015 {
         // Near the approach point: lower while the last few millimetres close.
