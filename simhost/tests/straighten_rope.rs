@@ -3,15 +3,13 @@
 
 use std::f64::consts::FRAC_PI_2;
 
-use glam::{DQuat, DVec3};
-use mujoco_rs::prelude::MjtObjBase;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use simhost::env::ActionError;
 use simhost::sim::Sim;
 use simhost::task::Task;
 use simhost::tasks::straighten_rope::{
-    self, N_NODES, N_SEG, ROPE_LEN, ROPE_RADIUS, SEG_LEN, SUCCESS_DEV, X_LINE, shape_metrics,
+    self, N_NODES, N_SEG, ROPE_LEN, RopeJoints, SEG_LEN, SUCCESS_DEV, X_LINE, shape_metrics,
 };
 use simhost::{Env, EnvConfig, TaskId};
 
@@ -21,17 +19,9 @@ fn build() -> (Sim, Box<dyn Task>) {
 
 /// Lays the rope flat from `start` with the given segment headings (world yaw).
 fn set_shape(sim: &mut Sim, start: (f64, f64), headings: &[f64; N_SEG]) {
-    let root = DVec3::new(start.0, start.1, ROPE_RADIUS);
-    sim.set_free_joint("rope0", root, DQuat::from_rotation_z(headings[0]))
-        .expect("root joint");
-    for k in 1..N_SEG {
-        let j = sim
-            .id(MjtObjBase::mjOBJ_JOINT, &format!("rope_bend{k}"))
-            .expect("bend joint");
-        let adr = sim.joint_qpos_adr(j);
-        sim.data.qpos_mut()[adr] = headings[k] - headings[k - 1];
-    }
-    sim.forward();
+    RopeJoints::new(sim)
+        .expect("rope joints")
+        .lay(sim, start, headings);
 }
 
 /// Straight along the line, centred at y = 0, shifted by `dx` off the line.

@@ -2,13 +2,14 @@
 //! along a fixed target line. Episode 70 steps, N_interv 10, N_noise 2.
 //!
 //! Rope: 12 capsules (3 cm long, 1 cm radius, 10 g each: L = 0.36 m, 0.12 kg) chained by
-//! hinges about the vertical, under a free-joint root. The hinges have Coulomb friction
-//! (`frictionloss`) and damping but no stiffness, so the rope is plastic: it keeps the shape
-//! it is pushed into, and a push drags two or three neighbouring segments along (a soft
-//! wire rather than a string). The chain is planar (no vertical hinges: with them the capsules
-//! rolled under a push and the rope crept afterwards); the free root still lets the whole
-//! rope tilt or lift. Rope self-collision is off. About 2x Pick-Cube's step cost (see the
-//! report in the tests' docs); a MuJoCo `cable` would need the elasticity plugin.
+//! hinges about the vertical, under a root with x, y, z slides and a yaw hinge. The hinges
+//! have Coulomb friction (`frictionloss`) and damping but no stiffness, so the rope is
+//! plastic: it keeps the shape it is pushed into, and a push drags two or three neighbouring
+//! segments along (a soft wire rather than a string). The chain is planar and cannot roll:
+//! with vertical hinges the capsules rolled under a push and the rope crept afterwards, and
+//! with a free root a straightened rope rolled away like a pencil. Rope self-collision is
+//! off. 15 rope dofs, 24 rope-floor contacts; no plugin (a MuJoCo `cable` needs the
+//! elasticity plugin and grows cubically with segments).
 //!
 //! Target line: x = [`X_LINE`] (0.5 m), along world y. Reset: a smooth random bend (heading
 //! `yaw + a sin(2 pi f s + phi)`, flattened until the end-to-end span is >= 0.93 L, since
@@ -36,8 +37,9 @@
 //! rope often separates by the end of a control step), `Env` doubles `dx`, `dy` for N_noise
 //! steps and in half of the episodes inverts `z`.
 //!
-//! Lowering onto the rope does not wedge: the fingertips rest on it (TCP ~3.7 cm), drag it
-//! along when moved and squeeze it out sideways within a few steps; raising frees them.
+//! Lowering onto the rope does not wedge or jam: the fingertips rest on its top (TCP at
+//! ~3.7 cm), slowly squeeze it out sideways (~3 mm per step), drag it along when moved, and
+//! raising frees them.
 //!
 //! Expert (Markovian, from the observation alone): if lowered with an off-line node
 //! between the fingertips and the line, push straight toward the line (x only: following
@@ -106,8 +108,17 @@ pub fn scene() -> String {
             r#"<geom name="rope{i}" type="capsule" fromto="0 0 0 {SEG_LEN} 0 0" size="{ROPE_RADIUS}" mass="{SEG_MASS}" friction="0.6" contype="2" conaffinity="1" rgba="0.8 0.5 0.2 1"/>"#
         );
     };
-    let _ = writeln!(s, r#"<body name="rope0" pos="{X_LINE} 0 {ROPE_RADIUS}">"#);
-    s.push_str("<freejoint name=\"rope0\"/>\n");
+    // Root: x, y, z slides and yaw, no roll or pitch: a straight rigid chain would otherwise
+    // roll away like a pencil when pushed sideways.
+    let _ = writeln!(s, r#"<body name="rope0" pos="0 0 {ROPE_RADIUS}">"#);
+    for (name, kind, axis) in [
+        ("rope_x", "slide", "1 0 0"),
+        ("rope_y", "slide", "0 1 0"),
+        ("rope_z", "slide", "0 0 1"),
+        ("rope_yaw", "hinge", "0 0 1"),
+    ] {
+        let _ = writeln!(s, r#"<joint name="{name}" type="{kind}" axis="{axis}"/>"#);
+    }
     geom(&mut s, 0);
     for i in 1..N_SEG {
         let _ = writeln!(s, r#"<body name="rope{i}" pos="{SEG_LEN} 0 0">"#);
@@ -159,11 +170,64 @@ pub fn build() -> Result<(Sim, Box<dyn Task>), SimError> {
     Ok((sim, Box::new(task)))
 }
 
+/// qpos addresses of the rope's joints.
+#[derive(Clone, Copy, Debug)]
+pub struct RopeJoints {
+    /// Root x, y, z slides and yaw hinge.
+    root: [usize; 4],
+    /// Bend hinge of segment k (relative to segment k - 1); entry 0 unused.
+    bend: [usize; N_SEG],
+    /// First of the rope's ROPE_DOFS contiguous velocity entries (one subtree).
+    dof0: usize,
+}
+
+/// Root slides and yaw, then one bend hinge per joint between segments.
+const ROPE_DOFS: usize = 4 + N_SEG - 1;
+
+impl RopeJoints {
+    pub fn new(sim: &Sim) -> Result<Self, SimError> {
+        let adr = |name: &str| -> Result<usize, SimError> {
+            Ok(sim.joint_qpos_adr(sim.id(MjtObjBase::mjOBJ_JOINT, name)?))
+        };
+        let mut bend = [0; N_SEG];
+        for (k, b) in bend.iter_mut().enumerate().skip(1) {
+            *b = adr(&format!("rope_bend{k}"))?;
+        }
+        // The rope is one subtree of 1-dof joints, so qpos and dof entries run together.
+        debug_assert_eq!(bend[N_SEG - 1], adr("rope_x")? + ROPE_DOFS - 1);
+        Ok(Self {
+            root: [
+                adr("rope_x")?,
+                adr("rope_y")?,
+                adr("rope_z")?,
+                adr("rope_yaw")?,
+            ],
+            bend,
+            dof0: sim.joint_dof_adr(sim.id(MjtObjBase::mjOBJ_JOINT, "rope_x")?),
+        })
+    }
+
+    /// Lays the rope flat on the table from node 0 at `start` (xy), segment k heading
+    /// `headings[k]` (world yaw), at rest; then recomputes kinematics.
+    pub fn lay(&self, sim: &mut Sim, start: (f64, f64), headings: &[f64; N_SEG]) {
+        let q = sim.data.qpos_mut();
+        let [x, y, z, yaw] = self.root;
+        q[x] = start.0;
+        q[y] = start.1;
+        q[z] = 0.0;
+        q[yaw] = headings[0];
+        for k in 1..N_SEG {
+            q[self.bend[k]] = headings[k] - headings[k - 1];
+        }
+        sim.data.qvel_mut()[self.dof0..self.dof0 + ROPE_DOFS].fill(0.0);
+        sim.forward();
+    }
+}
+
 pub struct StraightenRope {
     bodies: [usize; N_SEG],
     end_site: usize,
-    root_qpos: usize,
-    bend_qpos: [usize; N_SEG],
+    joints: RopeJoints,
     is_rope_geom: Vec<bool>,
     d_prev: f64,
 }
@@ -171,23 +235,16 @@ pub struct StraightenRope {
 impl StraightenRope {
     pub fn new(sim: &Sim) -> Result<Self, SimError> {
         let mut bodies = [0; N_SEG];
-        let mut bend_qpos = [0; N_SEG];
         let ngeom = sim.model.ffi().ngeom as usize;
         let mut is_rope_geom = vec![false; ngeom];
-        for i in 0..N_SEG {
-            bodies[i] = sim.id(MjtObjBase::mjOBJ_BODY, &format!("rope{i}"))?;
+        for (i, b) in bodies.iter_mut().enumerate() {
+            *b = sim.id(MjtObjBase::mjOBJ_BODY, &format!("rope{i}"))?;
             is_rope_geom[sim.id(MjtObjBase::mjOBJ_GEOM, &format!("rope{i}"))?] = true;
-            if i > 0 {
-                let j = sim.id(MjtObjBase::mjOBJ_JOINT, &format!("rope_bend{i}"))?;
-                bend_qpos[i] = sim.joint_qpos_adr(j);
-            }
         }
-        let root = sim.id(MjtObjBase::mjOBJ_JOINT, "rope0")?;
         Ok(Self {
             bodies,
             end_site: sim.id(MjtObjBase::mjOBJ_SITE, "rope_end")?,
-            root_qpos: sim.joint_qpos_adr(root),
-            bend_qpos,
+            joints: RopeJoints::new(sim)?,
             is_rope_geom,
             d_prev: 0.0,
         })
@@ -266,16 +323,7 @@ impl Task for StraightenRope {
         }
         let cx = pts.iter().map(|p| p.0).sum::<f64>() / N_NODES as f64;
         let cy = pts.iter().map(|p| p.1).sum::<f64>() / N_NODES as f64;
-        let root = DVec3::new(X_LINE + offset - cx, y_off - cy, ROPE_RADIUS);
-        let q = sim.data.qpos_mut();
-        let a = self.root_qpos;
-        q[a..a + 3].copy_from_slice(&root.to_array());
-        let half = 0.5 * h[0];
-        q[a + 3..a + 7].copy_from_slice(&[half.cos(), 0.0, 0.0, half.sin()]);
-        for k in 1..N_SEG {
-            q[self.bend_qpos[k]] = h[k] - h[k - 1];
-        }
-        sim.forward();
+        self.joints.lay(sim, (X_LINE + offset - cx, y_off - cy), &h);
         let nodes = self.nodes(sim);
         self.d_prev = shape_metrics(|k| (nodes[k].x, nodes[k].y)).0;
     }
