@@ -400,6 +400,8 @@ pub const TOUCH_SLACK: f64 = 0.003;
 /// TCP z = 0.0175).
 pub const TIP_BELOW_TCP: f64 = 0.0175;
 const EXPERT_GAIN: f64 = 1.5;
+/// Score penalty per metre of travel to a node (m of deviation per m).
+const TRAVEL_COST: f64 = 0.1;
 /// Node deviation below which a node needs no push.
 const TOL: f64 = 0.006;
 /// Lateral reach (y) within which a node counts as in front of the fingertips.
@@ -451,7 +453,8 @@ fn expert_goal(tcp: DVec3, nodes: &[(f64, f64); N_NODES]) -> ((f64, f64), f32) {
             .filter(|&i| e[i] * e[k] > 0.0)
             .map(|i| e[i].abs())
             .sum();
-        e[k].abs() + 0.25 * same
+        let travel = ((nodes[k].0 - tcp.x).powi(2) + (nodes[k].1 - tcp.y).powi(2)).sqrt();
+        e[k].abs() + 0.25 * same - TRAVEL_COST * travel
     };
     let j = (0..N_NODES)
         .max_by(|&a, &b| score(a).total_cmp(&score(b)))
