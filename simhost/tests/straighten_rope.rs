@@ -6,15 +6,20 @@ use std::f64::consts::FRAC_PI_2;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use simhost::env::ActionError;
+use simhost::safety::SafetyFacts;
 use simhost::sim::Sim;
 use simhost::task::Task;
 use simhost::tasks::straighten_rope::{
-    self, N_NODES, N_SEG, ROPE_LEN, RopeJoints, SEG_LEN, SUCCESS_DEV, X_LINE, shape_metrics,
+    self, FINGER_HALF, N_NODES, N_SEG, ROPE_LEN, ROPE_RADIUS, RopeJoints, SEG_LEN, SUCCESS_DEV,
+    X_LINE, shape_metrics,
 };
 use simhost::{Env, EnvConfig, TaskId};
 
+/// The task's sim and task with the robot at home.
 fn build() -> (Sim, Box<dyn Task>) {
-    straighten_rope::build().expect("scene compiles")
+    let (mut sim, task) = straighten_rope::build().expect("scene compiles");
+    sim.reset_home();
+    (sim, task)
 }
 
 /// Lays the rope flat from `start` with the given segment headings (world yaw).
@@ -188,6 +193,38 @@ fn rope_contact_doubles_motion_and_sometimes_inverts_z() {
         assert_eq!(disturbed, 2, "fires once per episode for N_noise steps");
     }
     assert!(inverted > 0 && kept > 0, "inverted {inverted}, kept {kept}");
+}
+
+/// Lowers the gripper in place (action z = 0) for `steps` control steps.
+fn lower_in_place(sim: &mut Sim, task: &dyn Task, steps: usize) {
+    let mut facts = SafetyFacts::default();
+    for _ in 0..steps {
+        let target = task.command(sim, &[0.0, 0.0, 0.0]);
+        sim.control_step(&target, &mut facts);
+    }
+}
+
+#[test]
+fn contact_trigger_sees_fingertips_at_the_rope_only() {
+    let (mut sim, task) = build();
+    let far = sim.tcp_pos().x + 0.15;
+    straight_at(&mut sim, far);
+    assert!(!task.disturbance_contact(&sim), "gripper raised at home");
+    lower_in_place(&mut sim, task.as_ref(), 5);
+    assert!(
+        !task.disturbance_contact(&sim),
+        "lowered 15 cm from the rope"
+    );
+    // Rope along y, its side 1 mm from the lowered fingertips.
+    let x = sim.tcp_pos().x + FINGER_HALF + ROPE_RADIUS + 0.001;
+    straight_at(&mut sim, x);
+    assert!(task.disturbance_contact(&sim), "lowered beside the rope");
+    straight_at(&mut sim, x + 0.01);
+    assert!(!task.disturbance_contact(&sim), "1 cm away");
+}
+
+fn straight_at(sim: &mut Sim, x: f64) {
+    set_shape(sim, (x, -0.5 * ROPE_LEN), &[FRAC_PI_2; N_SEG]);
 }
 
 #[test]
