@@ -9,7 +9,8 @@
 //! with vertical hinges the capsules rolled under a push and the rope crept afterwards, and
 //! with a free root a straightened rope rolled away like a pencil. Rope self-collision is
 //! off. 15 rope dofs, 24 rope-floor contacts; no plugin (a MuJoCo `cable` needs the
-//! elasticity plugin and grows cubically with segments).
+//! elasticity plugin and grows cubically with segments). Step cost: 1.35x Pick-Cube's
+//! (2.8 vs 2.1 ms CPU per control step with the expert, on a shared 2-core machine).
 //!
 //! Target line: x = [`X_LINE`] (0.5 m), along world y. Reset: a smooth random bend (heading
 //! `yaw + a sin(2 pi f s + phi)`, flattened until the end-to-end span is >= 0.93 L, since
