@@ -81,6 +81,13 @@ pub const SUCCESS_SPAN: f64 = 0.9;
 /// TCP heights of the discrete z action (0: pushing, 1: travel).
 pub const Z_LOW: f64 = 0.025;
 pub const Z_HIGH: f64 = 0.06;
+/// Half-extent of the closed fingertips along world x (pad width).
+pub const FINGER_HALF: f64 = 0.011;
+/// Fingertip-to-rope gap that still counts as touching for the disturbance trigger.
+pub const TOUCH_SLACK: f64 = 0.003;
+/// How far the closed fingertips reach below the TCP (measured: they touch the floor at
+/// TCP z = 0.0175).
+pub const TIP_BELOW_TCP: f64 = 0.0175;
 
 pub const SEG_MASS: f64 = 0.01;
 /// Bending friction (N m) per joint: about the floor-friction torque of two segments, so a
@@ -393,13 +400,6 @@ impl Task for StraightenRope {
     }
 }
 
-/// Half-extent of the closed fingertips along world x (pad width).
-pub const FINGER_HALF: f64 = 0.011;
-/// Fingertip-to-rope gap that still counts as touching for the disturbance trigger.
-pub const TOUCH_SLACK: f64 = 0.003;
-/// How far the closed fingertips reach below the TCP (measured: they touch the floor at
-/// TCP z = 0.0175).
-pub const TIP_BELOW_TCP: f64 = 0.0175;
 const EXPERT_GAIN: f64 = 1.5;
 /// Score penalty per metre of travel to a node (m of deviation per m).
 const TRAVEL_COST: f64 = 0.1;
