@@ -13,7 +13,7 @@ use std::time::Instant;
 
 use agents::{Agent, AgentConfig, Batch, Method, Mode, Policy, ReplayBuffers, Transition, flags};
 use anyhow::{Context, Result, bail};
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use simhost::{Env, EnvConfig, RewardMode, TaskId};
@@ -43,6 +43,9 @@ pub struct TrainOptions {
     /// The acting policy takes the learner's weights every this many updates, as an
     /// asynchronous actor would (a weight snapshot per step would dominate the run time).
     pub sync_every: u64,
+    /// Epsilon-greedy exploration of the discrete (gripper) action: the Double-DQN critic's
+    /// argmax never tries closing on its own without interventions to learn from.
+    pub grip_epsilon: f64,
     pub out: PathBuf,
     pub agent: AgentConfig,
 }
@@ -50,6 +53,8 @@ pub struct TrainOptions {
 #[derive(Clone, Debug, Serialize)]
 pub struct EvalPoint {
     pub env_steps: u64,
+    /// Mean return of the training episodes finished since the previous evaluation.
+    pub train_return: f64,
     pub updates: u64,
     pub success_rate: f64,
     pub violation_rate: f64,
@@ -91,6 +96,9 @@ pub fn agent_config_for(task: TaskId, method: Method, seed: u64) -> Result<Agent
         TaskId::PickCube | TaskId::StraightenRope => 0.5,
         TaskId::OpenCabinet | TaskId::ArrangeBoxes => 0.7,
     };
+    // Rewards here are O(1) per step (dense) or +10 once (sparse): an entropy bonus starting
+    // at alpha = 1 would swamp them for thousands of updates before auto-tuning brings it down.
+    cfg.init_temperature = 0.01;
     cfg.online_capacity = 200_000;
     cfg.intervention_capacity = 200_000;
     Ok(cfg)
@@ -180,6 +188,7 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
     let mut rng = ChaCha8Rng::seed_from_u64(opt.seed ^ 0x5EED);
     let mut batch = Batch::default();
     let mut action = vec![0.0f32; spec.action.dim()];
+    write_config(opt)?;
     let mut metrics = std::fs::File::create(opt.out.join("eval.csv"))?;
     writeln!(
         metrics,
@@ -193,6 +202,7 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
     let mut pending: Option<Pending> = None;
     let mut policy = snapshot_policy(&agent, opt.seed)?;
     let mut policy_version = 0u64;
+    let (mut ep_return, mut returns_sum, mut returns_n) = (0.0f64, 0.0f64, 0u32);
     while steps < opt.steps {
         let mut obs = env.reset().to_vec();
         episodes += 1;
@@ -225,12 +235,21 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                     policy = snapshot_policy(&agent, opt.seed ^ updates)?;
                     policy_version = updates;
                 }
-                let d = policy.act(&obs, Mode::Explore)?;
+                let mut d = policy.act(&obs, Mode::Explore)?;
+                if d.gripper.is_some() && rng.random_bool(opt.grip_epsilon) {
+                    d.gripper = Some(rng.random_range(0..2));
+                }
                 to_env_action(&d, &mut action);
             }
             let o = env.step(&action)?;
             steps += 1;
             agent.count_env_steps(1);
+            ep_return += f64::from(o.reward);
+            if o.terminated || o.truncated {
+                returns_sum += ep_return;
+                returns_n += 1;
+                ep_return = 0.0;
+            }
             if o.dense_reward > best + 1e-3 {
                 best = o.dense_reward;
                 since_best = 0;
@@ -262,7 +281,10 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                 action: action[..n_cont].to_vec(),
                 gripper: discrete as u32,
                 reward: o.reward,
-                done: o.terminated,
+                // Dense rewards pay every step the cube stays lifted: ending the return at a
+                // success would teach the agent to hover below it. Bootstrap through success
+                // there; sparse +10 successes are terminal as in the paper.
+                done: o.violation.is_some() || (o.terminated && opt.reward != RewardMode::Dense),
                 next_obs: env.obs().to_vec(),
                 flags: f,
             });
@@ -284,6 +306,7 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                 )?;
                 let p = EvalPoint {
                     env_steps: steps,
+                    train_return: returns_sum / f64::from(returns_n.max(1)),
                     updates,
                     success_rate: sr,
                     violation_rate: vr,
@@ -292,14 +315,16 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                 };
                 writeln!(
                     metrics,
-                    "{},{},{:.4},{:.4},{:.2},{:.1}",
+                    "{},{},{:.3},{:.4},{:.4},{:.2},{:.1}",
                     p.env_steps,
                     p.updates,
+                    p.train_return,
                     p.success_rate,
                     p.violation_rate,
                     p.mean_episode_len,
                     p.wall_s
                 )?;
+                (returns_sum, returns_n) = (0.0, 0);
                 progress(&p);
                 curve.push(p);
             }
@@ -329,6 +354,33 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
         wall_s: start.elapsed().as_secs_f64(),
         curve,
     })
+}
+
+/// The resolved configuration, so a run directory says how it was made.
+fn write_config(opt: &TrainOptions) -> Result<()> {
+    let train = format!(
+        "[train]\nmode = \"in-process\"\ntask = \"{}\"\nmethod = \"{}\"\nseed = {}\nsteps = {}\n\
+         reward = \"{:?}\"\noperator = \"{}\"\nwarmup = {}\nutd = {}\neval_every = {}\n\
+         eval_trials = {}\nsync_every = {}\ngrip_epsilon = {}\n\n[agent]\n",
+        opt.task,
+        opt.method.as_str(),
+        opt.seed,
+        opt.steps,
+        opt.reward,
+        opt.intervention.map_or("none".into(), |r| format!(
+            "rule(patience {}, hold {})",
+            r.patience, r.hold
+        )),
+        opt.warmup,
+        opt.utd,
+        opt.eval_every,
+        opt.eval_trials,
+        opt.sync_every,
+        opt.grip_epsilon,
+    );
+    let path = opt.out.join("config.toml");
+    std::fs::write(&path, train + &opt.agent.to_toml_string()?)
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 fn save_checkpoint(agent: &Agent, out: &Path) -> Result<()> {

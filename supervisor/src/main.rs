@@ -107,6 +107,9 @@ struct TrainArgs {
     /// Updates between weight snapshots taken by the acting policy.
     #[arg(long, default_value_t = 50)]
     sync_every: u64,
+    /// Probability of a random gripper action while exploring.
+    #[arg(long, default_value_t = 0.1)]
+    grip_epsilon: f64,
     /// Run directory (default runs/<task>-<method>-s<seed>).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -186,14 +189,16 @@ fn train(a: TrainArgs) -> Result<()> {
         eval_every: a.eval_every.max(1),
         eval_trials: a.eval_trials,
         sync_every: a.sync_every.max(1),
+        grip_epsilon: a.grip_epsilon.clamp(0.0, 1.0),
         agent: inprocess::agent_config_for(a.task, method, a.seed)?,
         out: out.clone(),
     };
     let report = inprocess::train(&opt, |p| {
         println!(
-            "steps {:>6}  updates {:>6}  eval success {:>5.1} %  violations {:>5.1} %  len {:>5.1}  {:>6.0} s",
+            "steps {:>6}  updates {:>6}  train return {:>7.2}  eval success {:>5.1} %  violations {:>5.1} %  len {:>5.1}  {:>6.0} s",
             p.env_steps,
             p.updates,
+            p.train_return,
             100.0 * p.success_rate,
             100.0 * p.violation_rate,
             p.mean_episode_len,
