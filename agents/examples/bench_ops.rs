@@ -39,6 +39,7 @@ fn time(name: &str, n: usize, mut f: impl FnMut()) {
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
+    agents::tune_allocator();
     let dev = Device::Cpu;
     let x = Var::from_vec(
         (0..256 * 256)
@@ -63,6 +64,20 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     )?;
     time("ln_silu fwd [256,256]", 200, || {
         std::hint::black_box(ops::ln_silu(x.as_tensor(), p.as_tensor()).unwrap());
+    });
+    let xs = x.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+    let ps = p.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+    let mut out = vec![0.0f32; 256 * 256];
+    time("ln_silu_slices fwd (no candle)", 500, || {
+        ops::ln_silu_slices(&xs, &ps, 256, &mut out);
+        std::hint::black_box(&out);
+    });
+    let mut e = vec![0.0f32; 256 * 256];
+    time("simd::exp over [256,256]", 500, || {
+        e.iter_mut()
+            .zip(&xs)
+            .for_each(|(o, x)| *o = agents::simd::exp(*x));
+        std::hint::black_box(&e);
     });
     time("ln_silu fwd+bwd [256,256]", 200, || {
         let y = ops::ln_silu(x.as_tensor(), p.as_tensor()).unwrap();

@@ -51,6 +51,9 @@ pub struct BenchReport {
     pub update_cpu_ms_p50: f64,
     pub decision_us_p50: f64,
     pub decision_us_p99: f64,
+    /// Thread CPU time per decision (excludes time the thread was preempted).
+    pub decision_cpu_us_p50: f64,
+    pub decision_cpu_us_p99: f64,
     /// Learner RSS after filling both buffers with `transitions_per_buffer` and updating.
     pub rss_mib: Option<f64>,
     pub transitions_per_buffer: usize,
@@ -93,6 +96,15 @@ pub fn peer_batch(cfg: &AgentConfig, rng: &mut ChaCha8Rng) -> Batch {
 
 /// Process CPU time (CLOCK_PROCESS_CPUTIME_ID), seconds.
 fn cpu_seconds() -> f64 {
+    clock(2)
+}
+
+/// This thread's CPU time (CLOCK_THREAD_CPUTIME_ID), seconds.
+fn thread_cpu_seconds() -> f64 {
+    clock(3)
+}
+
+fn clock(id: i32) -> f64 {
     #[repr(C)]
     struct Timespec {
         sec: i64,
@@ -103,7 +115,7 @@ fn cpu_seconds() -> f64 {
     }
     let mut ts = Timespec { sec: 0, nsec: 0 };
     // SAFETY: clock_gettime writes one timespec through the pointer.
-    let rc = unsafe { clock_gettime(2, &mut ts) };
+    let rc = unsafe { clock_gettime(id, &mut ts) };
     if rc != 0 {
         return 0.0;
     }
@@ -146,13 +158,17 @@ pub fn run_learner_bench(opts: &BenchOptions, run_dir: &Path) -> Result<BenchRep
     let mut obs = vec![0.0f32; cfg.obs_dim];
     normal_fill(&mut rng, &mut obs);
     let mut dec = Vec::with_capacity(opts.decisions);
+    let mut dec_cpu = Vec::with_capacity(opts.decisions);
     for _ in 0..opts.decisions {
-        let t = Instant::now();
+        let (t, c) = (Instant::now(), thread_cpu_seconds());
         let d = policy.act(&obs, Mode::Explore)?;
         dec.push(t.elapsed().as_secs_f64());
+        dec_cpu.push(thread_cpu_seconds() - c);
         std::hint::black_box(d);
     }
-    let (dec_med, dec_p99) = percentiles(dec[opts.decision_warmup.min(dec.len() - 1)..].to_vec());
+    let skip = opts.decision_warmup.min(dec.len() - 1);
+    let (dec_med, dec_p99) = percentiles(dec[skip..].to_vec());
+    let (dec_cpu_med, dec_cpu_p99) = percentiles(dec_cpu[skip..].to_vec());
 
     let rss = if opts.rss_transitions > 0 {
         let dir = run_dir.join("bench-buffers");
@@ -197,6 +213,8 @@ pub fn run_learner_bench(opts: &BenchOptions, run_dir: &Path) -> Result<BenchRep
         update_cpu_ms_p50: cpu_med * 1e3,
         decision_us_p50: dec_med * 1e6,
         decision_us_p99: dec_p99 * 1e6,
+        decision_cpu_us_p50: dec_cpu_med * 1e6,
+        decision_cpu_us_p99: dec_cpu_p99 * 1e6,
         rss_mib: rss,
         transitions_per_buffer: opts.rss_transitions,
     })

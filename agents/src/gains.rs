@@ -790,6 +790,83 @@ pub struct PolicyWeights {
     pub bc: Option<MlpWeights>,
 }
 
+impl PolicyWeights {
+    /// Flattens into one f32 slice for a shared-memory weights channel:
+    /// `[version_lo, version_hi, n_critics, has_grip, has_bc]` (as f32 bit patterns) then each
+    /// network's `theta` in the order actor, critics, grip, bc. Dimensions are not stored:
+    /// both sides build them from the same config.
+    pub fn to_flat(&self) -> Vec<f32> {
+        let mut v = vec![
+            f32::from_bits(self.version as u32),
+            f32::from_bits((self.version >> 32) as u32),
+            f32::from_bits(self.critics.len() as u32),
+            f32::from_bits(self.grip.is_some() as u32),
+            f32::from_bits(self.bc.is_some() as u32),
+        ];
+        v.extend_from_slice(&self.actor.theta);
+        for c in &self.critics {
+            v.extend_from_slice(&c.theta);
+        }
+        for n in self.grip.iter().chain(self.bc.iter()) {
+            v.extend_from_slice(&n.theta);
+        }
+        v
+    }
+
+    /// Inverse of [`PolicyWeights::to_flat`] for an agent built from `cfg`.
+    pub fn from_flat(cfg: &AgentConfig, v: &[f32]) -> Result<Self, Error> {
+        let bad = |m: &str| Error::Input(format!("policy weights: {m}"));
+        if v.len() < 5 {
+            return Err(bad("too short"));
+        }
+        let version = v[0].to_bits() as u64 | ((v[1].to_bits() as u64) << 32);
+        let (m, has_grip, has_bc) = (
+            v[2].to_bits() as usize,
+            v[3].to_bits() == 1,
+            v[4].to_bits() == 1,
+        );
+        let (o, a, h) = (cfg.obs_dim, cfg.act_dim, cfg.hidden);
+        let dims = |inp, out| crate::nn::MlpDims {
+            inp,
+            hidden: h,
+            out,
+        };
+        let mut at = 5;
+        let mut next = |d: crate::nn::MlpDims| -> Result<MlpWeights, Error> {
+            let end = at + d.len();
+            let s = v
+                .get(at..end)
+                .ok_or_else(|| bad("too short for the config's shapes"))?;
+            at = end;
+            MlpWeights::from_theta(d, s.to_vec())
+        };
+        let actor = next(dims(o, 2 * a))?;
+        let critics = (0..m)
+            .map(|_| next(dims(o + a, cfg.atoms())))
+            .collect::<Result<Vec<_>, _>>()?;
+        let grip = if has_grip {
+            Some(next(dims(o, cfg.gripper_actions))?)
+        } else {
+            None
+        };
+        let bc = if has_bc {
+            Some(next(dims(o, a))?)
+        } else {
+            None
+        };
+        if at != v.len() {
+            return Err(bad("longer than the config's shapes"));
+        }
+        Ok(Self {
+            version,
+            actor,
+            critics,
+            grip,
+            bc,
+        })
+    }
+}
+
 /// Exploration (training episodes) or the deterministic evaluation policy.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Mode {
@@ -975,10 +1052,13 @@ impl Policy {
         if obs.len() != o || n == 0 || n * a != actions.len() {
             return Err(Error::Input("pick_among: bad shapes".into()));
         }
-        self.x.resize(n * (o + a), 0.0);
-        self.score.resize(n, 0.0);
-        for z in &mut self.z {
-            z.resize(n * self.atoms, 0.0);
+        // Grow only: `act` relies on room for its N candidates.
+        if self.x.len() < n * (o + a) {
+            self.x.resize(n * (o + a), 0.0);
+            self.score.resize(n, 0.0);
+            for z in &mut self.z {
+                z.resize(n * self.atoms, 0.0);
+            }
         }
         for c in 0..n {
             let row = &mut self.x[c * (o + a)..(c + 1) * (o + a)];

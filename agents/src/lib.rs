@@ -29,6 +29,7 @@ pub mod buffer;
 pub mod checkpoint;
 pub mod config;
 pub mod gains;
+pub mod learner;
 pub mod nn;
 pub mod ops;
 pub mod simd;
@@ -40,6 +41,7 @@ use std::path::PathBuf;
 pub use buffer::{Batch, ReplayBuffers, Transition, flags};
 pub use config::{AgentConfig, Method};
 pub use gains::{Agent, Counters, Decision, Mode, Policy, PolicyWeights, UpdateStats};
+pub use learner::Learner;
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {

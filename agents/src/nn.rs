@@ -288,13 +288,47 @@ fn mm(
     }
 }
 
-/// Activations saved by the forward pass for the backward pass.
+/// Activations saved by the forward pass for the backward pass. Their buffers come from and
+/// go back to a per-thread pool, so steady-state updates neither allocate nor zero-fill them.
 #[derive(Debug)]
 struct Saved {
     h0: Vec<f32>,
     a0: Vec<f32>,
     h1: Vec<f32>,
     a1: Vec<f32>,
+}
+
+thread_local! {
+    static POOL: std::cell::RefCell<Vec<Vec<f32>>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// A buffer of length `n` whose contents are unspecified (callers overwrite all of it).
+fn take_buf(n: usize) -> Vec<f32> {
+    let reused = POOL.with(|p| {
+        let mut p = p.borrow_mut();
+        let i = p.iter().position(|v| v.capacity() >= n)?;
+        Some(p.swap_remove(i))
+    });
+    let mut v = reused.unwrap_or_default();
+    v.resize(n, 0.0);
+    v
+}
+
+fn give_buf(v: Vec<f32>) {
+    POOL.with(|p| {
+        let mut p = p.borrow_mut();
+        if p.len() < 64 {
+            p.push(v);
+        }
+    });
+}
+
+impl Drop for Saved {
+    fn drop(&mut self) {
+        for v in [&mut self.h0, &mut self.a0, &mut self.h1, &mut self.a1] {
+            give_buf(std::mem::take(v));
+        }
+    }
 }
 
 /// The whole MLP as one differentiable candle op: `(x [B, in], theta [P]) -> [B, out]`.
@@ -360,8 +394,7 @@ impl CustomOp2 for MlpOp {
         let [w0, ln0, w1, ln1, w2, b2] = d.segments().map(|(_, r, _)| &th[r]);
         let h = d.hidden;
         let n = rows * h;
-        let (mut h0, mut a0, mut h1, mut a1) =
-            (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        let (mut h0, mut a0, mut h1, mut a1) = (take_buf(n), take_buf(n), take_buf(n), take_buf(n));
         mm(&mut h0, false, x, (inp, 1), w0, (h, 1), rows, inp, h, true);
         ops::ln_silu_slices(&h0, ln0, h, &mut a0);
         mm(&mut h1, false, &a0, (h, 1), w1, (h, 1), rows, h, h, true);
@@ -441,10 +474,10 @@ impl CustomOp2 for MlpOp {
                         .for_each(|(a, b)| *a += b);
                 }
             }
-            let mut da = vec![0.0f32; n];
+            let mut da = take_buf(n);
             mm(&mut da, false, &g, (o, 1), w2, (1, o), rows, o, h, true);
             // a1 = ln_silu(h1; ln1), h1 = a0 @ w1
-            let mut dh = vec![0.0f32; n];
+            let mut dh = take_buf(n);
             let mut dln = vec![0.0f32; 3 * h];
             ops::ln_silu_bwd_slices(&sv.h1, ln1, &da, h, &mut dh, &mut dln);
             if want_dtheta {
@@ -506,6 +539,8 @@ impl CustomOp2 for MlpOp {
                 None
             };
             drop(sv);
+            give_buf(da);
+            give_buf(dh);
             Ok((dx, dtheta))
         })
     }

@@ -46,8 +46,18 @@ pub fn ln_silu(x: &Tensor, p: &Tensor) -> CResult<Tensor> {
 
 struct LnSilu;
 
+/// Threads for row-parallel kernels: candle's count, 1 for small inputs (a rayon hand-off
+/// costs more than ~64 rows of work).
+fn row_threads(rows: usize) -> usize {
+    if rows < 128 {
+        1
+    } else {
+        candle_core::utils::get_num_threads().min(rows / 64).max(1)
+    }
+}
+
 /// Backward of [`ln_silu`] on plain slices: writes dx, accumulates (db, dgamma, dbeta) into
-/// `dp` (`[3, H]`).
+/// `dp` (`[3, H]`). Rows are split across threads, each with its own `dp` partial.
 pub fn ln_silu_bwd_slices(
     x: &[f32],
     p: &[f32],
@@ -56,12 +66,41 @@ pub fn ln_silu_bwd_slices(
     dx: &mut [f32],
     dp: &mut [f32],
 ) {
-    ln_silu_bwd(x, p, dout, h, dx, dp)
+    let rows = x.len() / h;
+    let t = row_threads(rows);
+    if t <= 1 {
+        return ln_silu_bwd(x, p, dout, h, dx, dp);
+    }
+    let chunk = rows.div_ceil(t) * h;
+    let mut partials = vec![vec![0.0f32; 3 * h]; t];
+    rayon::scope(|sc| {
+        for (((xc, gc), dxc), part) in x
+            .chunks(chunk)
+            .zip(dout.chunks(chunk))
+            .zip(dx.chunks_mut(chunk))
+            .zip(partials.iter_mut())
+        {
+            sc.spawn(move |_| ln_silu_bwd(xc, p, gc, h, dxc, part));
+        }
+    });
+    for part in &partials {
+        dp.iter_mut().zip(part).for_each(|(a, b)| *a += b);
+    }
 }
 
-/// [`ln_silu`] on plain row-major slices (the inference path), `x: [R, H]`, `p: [3, H]`.
+/// [`ln_silu`] on plain row-major slices, `x: [R, H]`, `p: [3, H]`; rows split across threads.
 pub fn ln_silu_slices(x: &[f32], p: &[f32], h: usize, out: &mut [f32]) {
-    ln_silu_fwd(x, p, h, out)
+    let rows = x.len() / h;
+    let t = row_threads(rows);
+    if t <= 1 {
+        return ln_silu_fwd(x, p, h, out);
+    }
+    let chunk = rows.div_ceil(t) * h;
+    rayon::scope(|sc| {
+        for (xc, oc) in x.chunks(chunk).zip(out.chunks_mut(chunk)) {
+            sc.spawn(move |_| ln_silu_fwd(xc, p, h, oc));
+        }
+    });
 }
 
 // Reductions with 16 independent lanes: one accumulator is a serial dependency chain that the
@@ -326,7 +365,25 @@ impl CustomOp2 for QuantileHuber {
         let z = slice(s1, l1, "quantile-huber z")?;
         let y = slice(s2, l2, "quantile-huber y")?;
         let mut dz = vec![0.0f32; b * mk];
-        let total = qh_kernel(z, y, mk, j, self.k, self.kappa, &mut dz);
+        let t = row_threads(b);
+        let total = if t <= 1 {
+            qh_kernel(z, y, mk, j, self.k, self.kappa, &mut dz)
+        } else {
+            let rows = b.div_ceil(t);
+            let mut totals = vec![0.0f64; t];
+            let (k, kappa) = (self.k, self.kappa);
+            rayon::scope(|sc| {
+                for (((zc, yc), dc), tot) in z
+                    .chunks(rows * mk)
+                    .zip(y.chunks(rows * j))
+                    .zip(dz.chunks_mut(rows * mk))
+                    .zip(totals.iter_mut())
+                {
+                    sc.spawn(move |_| *tot = qh_kernel(zc, yc, mk, j, k, kappa, dc));
+                }
+            });
+            totals.iter().sum()
+        };
         let n = (b * mk * j) as f32;
         dz.iter_mut().for_each(|d| *d /= n);
         *self

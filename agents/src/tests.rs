@@ -443,3 +443,24 @@ fn gains_learns_a_one_step_problem() {
     let end = dist(&agent.act(&obs, Mode::Eval).unwrap().action);
     assert!(end < 0.15 && end < start, "distance to a* {start} -> {end}");
 }
+
+#[test]
+fn policy_weights_round_trip_through_a_flat_slice() {
+    let cfg = small(Method::Ibrl);
+    let mut agent = Agent::new(&cfg).unwrap();
+    agent.update(&batch(&cfg, 30)).unwrap();
+    let w = agent.weights().unwrap();
+    let flat = w.to_flat();
+    let back = crate::PolicyWeights::from_flat(&cfg, &flat).unwrap();
+    assert_eq!(back, w);
+    assert_eq!(back.version, 1);
+    assert!(crate::PolicyWeights::from_flat(&cfg, &flat[..flat.len() - 1]).is_err());
+    assert!(crate::PolicyWeights::from_flat(&small(Method::Gains), &flat).is_err());
+    // A policy rebuilt from the slice acts exactly like the agent's own.
+    let obs = vec![0.1f32; cfg.obs_dim];
+    let mut p = crate::Policy::new(&cfg, back, 1).unwrap();
+    assert_eq!(
+        p.act(&obs, Mode::Eval).unwrap(),
+        agent.act(&obs, Mode::Eval).unwrap()
+    );
+}

@@ -1,0 +1,147 @@
+//! [`Learner`]: an [`Agent`] with its replay buffers and checkpoint in a run directory, the
+//! unit the learner process (or an in-process trainer) drives:
+//!
+//! ```no_run
+//! # fn main() -> Result<(), agents::Error> {
+//! use agents::{AgentConfig, Learner, Mode, Transition};
+//! let cfg = AgentConfig::default();
+//! let mut learner = Learner::open(std::path::Path::new("runs/demo"), &cfg)?; // resumes if present
+//! let obs = vec![0.0f32; cfg.obs_dim];
+//! let d = learner.agent.act(&obs, Mode::Explore)?;
+//! learner.observe(&Transition {
+//!     obs: &obs, action: &d.action, gripper: d.gripper.unwrap_or(0), reward: 0.0,
+//!     done: false, next_obs: &obs, flags: 0,
+//! })?;
+//! if let Some(stats) = learner.train_step()? { println!("{stats:?}"); }
+//! learner.checkpoint()?;
+//! # Ok(()) }
+//! ```
+//!
+//! Layout: `<run>/buffers/{online,intervention}.buf` (memory-mapped, survive a crash as they
+//! are) and `<run>/checkpoints/latest.safetensors` (written atomically by [`Learner::checkpoint`]).
+
+use std::path::{Path, PathBuf};
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::{Agent, AgentConfig, Batch, Error, ReplayBuffers, Transition, UpdateStats};
+
+#[derive(Debug)]
+pub struct Learner {
+    pub agent: Agent,
+    pub buffers: ReplayBuffers,
+    batch: Batch,
+    rng: ChaCha8Rng,
+    checkpoint: PathBuf,
+    /// Updates wait until the buffers hold this many transitions (default: one batch).
+    pub min_transitions: usize,
+}
+
+impl Learner {
+    /// Maps the run's buffers (creating them when new) and restores the latest checkpoint
+    /// when one exists. A checkpoint that does not match `cfg` is an error, not ignored.
+    pub fn open(run_dir: &Path, cfg: &AgentConfig) -> Result<Self, Error> {
+        let mut agent = Agent::new(cfg)?;
+        let buffers = ReplayBuffers::open(&run_dir.join("buffers"), cfg)?;
+        let ck_dir = run_dir.join("checkpoints");
+        std::fs::create_dir_all(&ck_dir).map_err(|e| Error::Io {
+            path: ck_dir.clone(),
+            source: e,
+        })?;
+        let checkpoint = ck_dir.join("latest.safetensors");
+        if checkpoint.exists() {
+            agent.load(&checkpoint)?;
+        }
+        // Distinct stream from the agent's, and moved on by the restored update count.
+        let rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xb0ff_e125 ^ agent.counters().updates);
+        Ok(Self {
+            agent,
+            buffers,
+            batch: Batch::default(),
+            rng,
+            checkpoint,
+            min_transitions: cfg.batch_size,
+        })
+    }
+
+    /// Stores one transition and counts the environment step.
+    pub fn observe(&mut self, t: &Transition) -> Result<(), Error> {
+        self.buffers.push(t)?;
+        self.agent.count_env_steps(1);
+        Ok(())
+    }
+
+    /// One update on a fresh 50/50 batch, or `None` while the buffers are too small.
+    pub fn train_step(&mut self) -> Result<Option<UpdateStats>, Error> {
+        let have = self.buffers.online.len();
+        if have < self.min_transitions.max(1) {
+            return Ok(None);
+        }
+        let size = self.agent.config().batch_size;
+        self.buffers.sample(&mut self.rng, size, &mut self.batch)?;
+        Ok(Some(self.agent.update(&self.batch)?))
+    }
+
+    /// Writes `checkpoints/latest.safetensors` (atomically).
+    pub fn checkpoint(&self) -> Result<(), Error> {
+        self.agent.save(&self.checkpoint)
+    }
+
+    pub fn checkpoint_path(&self) -> &Path {
+        &self.checkpoint
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Mode;
+
+    #[test]
+    fn a_restarted_learner_resumes_buffers_counters_and_weights() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = AgentConfig {
+            hidden: 16,
+            batch_size: 8,
+            online_capacity: 100,
+            intervention_capacity: 100,
+            ..Default::default()
+        };
+        let obs = vec![0.2f32; cfg.obs_dim];
+        let eval = {
+            let mut l = Learner::open(dir.path(), &cfg).unwrap();
+            for i in 0..20 {
+                let d = l.agent.act(&obs, Mode::Explore).unwrap();
+                let flags = if i % 4 == 0 {
+                    crate::flags::INTERVENTION
+                } else {
+                    0
+                };
+                let t = Transition {
+                    obs: &obs,
+                    action: &d.action,
+                    gripper: d.gripper.unwrap_or(0),
+                    reward: 1.0,
+                    done: false,
+                    next_obs: &obs,
+                    flags,
+                };
+                l.observe(&t).unwrap();
+                l.train_step().unwrap();
+            }
+            l.checkpoint().unwrap();
+            l.agent.act(&obs, Mode::Eval).unwrap()
+        }; // dropped as a crash would
+        let mut l = Learner::open(dir.path(), &cfg).unwrap();
+        assert_eq!(l.buffers.online.len(), 20);
+        assert_eq!(l.buffers.intervention.len(), 5);
+        assert_eq!(l.agent.counters().env_steps, 20);
+        assert_eq!(l.agent.counters().updates, 13); // from the 8th transition on
+        assert_eq!(l.agent.act(&obs, Mode::Eval).unwrap(), eval);
+        assert!(l.train_step().unwrap().is_some());
+        // Another config's checkpoint is refused rather than silently replaced.
+        let other = AgentConfig { hidden: 32, ..cfg };
+        assert!(Learner::open(dir.path(), &other).is_err());
+    }
+}
