@@ -72,13 +72,6 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         ops::ln_silu_slices(&xs, &ps, 256, &mut out);
         std::hint::black_box(&out);
     });
-    let mut e = vec![0.0f32; 256 * 256];
-    time("simd::exp over [256,256]", 500, || {
-        e.iter_mut()
-            .zip(&xs)
-            .for_each(|(o, x)| *o = agents::simd::exp(*x));
-        std::hint::black_box(&e);
-    });
     time("ln_silu fwd+bwd [256,256]", 200, || {
         let y = ops::ln_silu(x.as_tensor(), p.as_tensor()).unwrap();
         std::hint::black_box(y.sum_all().unwrap().backward().unwrap());

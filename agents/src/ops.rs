@@ -169,7 +169,7 @@ fn ln_silu_fwd(x: &[f32], p: &[f32], h: usize, out: &mut [f32]) {
         let var = sumsq_dev16(or, mean) * inv_h;
         let rstd = 1.0 / (var + LN_EPS).sqrt();
         for ((o, g), beta) in or.iter_mut().zip(g).zip(beta) {
-            let y = (*o - mean) * rstd * g + beta;
+            let y = ((*o - mean) * rstd).mul_add(*g, *beta);
             *o = y * simd::sigmoid(y);
         }
     }
@@ -203,9 +203,9 @@ fn ln_silu_bwd(x: &[f32], p: &[f32], dout: &[f32], h: usize, dx: &mut [f32], dp:
         {
             let v = (*xh - mean) * rstd;
             *xh = v;
-            let y = v * g + beta;
+            let y = v.mul_add(*g, *beta);
             let s = simd::sigmoid(y);
-            let dy = dout * s * (1.0 + y * (1.0 - s));
+            let dy = dout * s * y.mul_add(1.0 - s, 1.0);
             *dbeta += dy;
             *dg += dy * v;
             *d = dy * g;
@@ -213,7 +213,7 @@ fn ln_silu_bwd(x: &[f32], p: &[f32], dout: &[f32], h: usize, dx: &mut [f32], dp:
         let m1 = sum16(dxr) * inv_h;
         let m2 = dot16(dxr, &xhat) * inv_h;
         for ((d, xh), db) in dxr.iter_mut().zip(&xhat).zip(db.iter_mut()) {
-            let v = rstd * (*d - m1 - xh * m2);
+            let v = rstd * xh.mul_add(-m2, *d - m1);
             *d = v;
             *db += v;
         }

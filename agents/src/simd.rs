@@ -5,7 +5,7 @@
 /// without branches or libm calls so loops over it vectorise. Relative error < 2e-7 on
 /// [-87, 88]; inputs outside are clamped.
 #[inline(always)]
-pub fn exp(x: f32) -> f32 {
+pub(crate) fn exp(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_359_4;
     const LN2_LO: f32 = -2.121_944_4e-4;
@@ -13,14 +13,15 @@ pub fn exp(x: f32) -> f32 {
     #[allow(clippy::manual_clamp)] // clamp keeps NaN; this maps it to -87
     let x = x.max(-87.0).min(88.0);
     let n = (x * LOG2E + 0.5).floor();
-    let f = x - n * LN2_HI - n * LN2_LO;
+    // mul_add: one FMA each under the AVX2/AVX-512 builds (Rust never contracts a*b+c itself).
+    let f = n.mul_add(-LN2_LO, n.mul_add(-LN2_HI, x));
     let p = 1.987_569_1e-4_f32;
-    let p = p * f + 1.398_199_9e-3;
-    let p = p * f + 8.333_452e-3;
-    let p = p * f + 4.166_579_6e-2;
-    let p = p * f + 1.666_666_5e-1;
-    let p = p * f + 0.5;
-    let e = p * f * f + f + 1.0;
+    let p = p.mul_add(f, 1.398_199_9e-3);
+    let p = p.mul_add(f, 8.333_452e-3);
+    let p = p.mul_add(f, 4.166_579_6e-2);
+    let p = p.mul_add(f, 1.666_666_5e-1);
+    let p = p.mul_add(f, 0.5);
+    let e = (p * f).mul_add(f, f + 1.0);
     // 2^n through the exponent bits. `as i32` would add a scalar NaN/saturation check per
     // lane; n is finite and in [-126, 128) here.
     // SAFETY: n is finite and within i32 range (x was clamped to [-87, 88] above).
@@ -29,8 +30,11 @@ pub fn exp(x: f32) -> f32 {
 }
 
 /// Logistic sigmoid on top of [`exp`].
+///
+/// Both use `mul_add`: call them only from `multiversion!` kernels (one FMA each with
+/// AVX2/AVX-512; a libm call in the pre-AVX2 fallback build).
 #[inline(always)]
-pub fn sigmoid(x: f32) -> f32 {
+pub(crate) fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + exp(-x))
 }
 
