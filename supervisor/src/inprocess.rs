@@ -60,6 +60,10 @@ pub struct EvalPoint {
     pub violation_rate: f64,
     pub mean_episode_len: f64,
     pub wall_s: f64,
+    /// The last update's losses and temperature.
+    pub critic_loss: f32,
+    pub actor_loss: f32,
+    pub alpha: f32,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -202,6 +206,7 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
     let mut pending: Option<Pending> = None;
     let mut policy = snapshot_policy(&agent, opt.seed)?;
     let mut policy_version = 0u64;
+    let mut last = agents::UpdateStats::default();
     let (mut ep_return, mut returns_sum, mut returns_n) = (0.0f64, 0.0f64, 0u32);
     while steps < opt.steps {
         let mut obs = env.reset().to_vec();
@@ -276,11 +281,18 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                 f |= flags::GRIPPER_CHANGED;
             }
             last_discrete = discrete;
+            // The buffer stores the task reward alone; the agent adds the -1 penalties from
+            // the flags (so methods that treat them differently, e.g. RLIF, can).
+            let task_reward = match (o.violation, opt.reward) {
+                (Some(_), RewardMode::Sparse) => 0.0,
+                (Some(_), RewardMode::SparseTimePenalty) => simhost::env::TIME_PENALTY,
+                _ => o.reward,
+            };
             pending = Some(Pending {
                 obs: obs.clone(),
                 action: action[..n_cont].to_vec(),
                 gripper: discrete as u32,
-                reward: o.reward,
+                reward: task_reward,
                 // Dense rewards pay every step the cube stays lifted: ending the return at a
                 // success would teach the agent to hover below it. Bootstrap through success
                 // there; sparse +10 successes are terminal as in the paper.
@@ -293,7 +305,7 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
             if steps >= opt.warmup {
                 for _ in 0..opt.utd {
                     buffers.sample(&mut rng, opt.agent.batch_size, &mut batch)?;
-                    agent.update(&batch)?;
+                    last = agent.update(&batch)?;
                     updates += 1;
                 }
             }
@@ -312,6 +324,9 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                     violation_rate: vr,
                     mean_episode_len: len,
                     wall_s: start.elapsed().as_secs_f64(),
+                    critic_loss: last.critic_loss,
+                    actor_loss: last.actor_loss,
+                    alpha: last.alpha,
                 };
                 writeln!(
                     metrics,

@@ -195,14 +195,17 @@ fn train(a: TrainArgs) -> Result<()> {
     };
     let report = inprocess::train(&opt, |p| {
         println!(
-            "steps {:>6}  updates {:>6}  train return {:>7.2}  eval success {:>5.1} %  violations {:>5.1} %  len {:>5.1}  {:>6.0} s",
+            "steps {:>6}  updates {:>6}  train return {:>7.2}  eval success {:>5.1} %  violations {:>5.1} %  len {:>5.1}  {:>6.0} s  (critic {:.3} actor {:.3} alpha {:.4})",
             p.env_steps,
             p.updates,
             p.train_return,
             100.0 * p.success_rate,
             100.0 * p.violation_rate,
             p.mean_episode_len,
-            p.wall_s
+            p.wall_s,
+            p.critic_loss,
+            p.actor_loss,
+            p.alpha
         );
     })?;
     println!(
