@@ -464,3 +464,114 @@ fn policy_weights_round_trip_through_a_flat_slice() {
         agent.act(&obs, Mode::Eval).unwrap()
     );
 }
+
+/// Pessimistic exploration on a hand-built critic: one atom set per sign of the action,
+/// `risky` (higher mean, bad lower tail) for a > 0 and `safe` for a < 0. With tau_th = 0.5
+/// the policy must pick the safe candidate; with tau_th = 1 (plain mean) the risky one.
+#[test]
+fn pessimistic_selection_on_a_hand_built_critic() {
+    use crate::nn::{MlpDims, MlpWeights};
+    let risky = [-10.0f64, 20.0, 30.0, 40.0]; // mean 20, lower-half mean 5
+    let safe = [6.0f64, 7.0, 8.0, 9.0]; // mean 7.5, lower-half mean 6.5
+    // Hidden layer of 2 with h0 = [a, -a]: LayerNorm gives +-a/sqrt(a^2 + eps), SiLU of that,
+    // and the second layer (identity weights) repeats it. So a1 = u for a > 0, v for a < 0.
+    let a = 0.9f64;
+    let xh = a / (a * a + crate::ops::LN_EPS as f64).sqrt();
+    let silu = |y: f64| y / (1.0 + (-y).exp());
+    let xh2 = {
+        let (p, q) = (silu(xh), silu(-xh));
+        let m = (p + q) / 2.0;
+        let sd = (((p - m).powi(2) + (q - m).powi(2)) / 2.0 + crate::ops::LN_EPS as f64).sqrt();
+        ((p - m) / sd, (q - m) / sd)
+    };
+    let (u0, u1) = (silu(xh2.0), silu(xh2.1)); // a1 for a > 0; swapped for a < 0
+    // Solve [u0 u1; u1 u0] [r0; r1] = [risky; safe] for the output rows r0, r1.
+    let det = u0 * u0 - u1 * u1;
+    let r0: Vec<f64> = (0..4)
+        .map(|k| (u0 * risky[k] - u1 * safe[k]) / det)
+        .collect();
+    let r1: Vec<f64> = (0..4)
+        .map(|k| (u0 * safe[k] - u1 * risky[k]) / det)
+        .collect();
+    let dims = MlpDims {
+        inp: 2,
+        hidden: 2,
+        out: 4,
+    };
+    let ln = [0.0f32, 0.0, 1.0, 1.0, 0.0, 0.0];
+    let mut theta = vec![0.0f32, 0.0, 1.0, -1.0]; // w0: obs ignored, action -> [a, -a]
+    theta.extend(ln);
+    theta.extend([1.0f32, 0.0, 0.0, 1.0]); // w1 = identity
+    theta.extend(ln);
+    theta.extend(r0.iter().map(|&v| v as f32));
+    theta.extend(r1.iter().map(|&v| v as f32));
+    theta.extend([0.0f32; 4]); // b2
+    let critic = MlpWeights::from_theta(dims, theta).unwrap();
+    let actor = MlpWeights::from_theta(
+        MlpDims {
+            inp: 1,
+            hidden: 2,
+            out: 2,
+        },
+        vec![
+            0.0;
+            MlpDims {
+                inp: 1,
+                hidden: 2,
+                out: 2
+            }
+            .len()
+        ],
+    )
+    .unwrap();
+    let cfg = AgentConfig {
+        obs_dim: 1,
+        act_dim: 1,
+        gripper_actions: 0,
+        hidden: 2,
+        critics: 1,
+        quantiles: 4,
+        drop_per_critic: 1,
+        ..small(Method::Gains)
+    };
+    let w = crate::PolicyWeights {
+        version: 0,
+        actor,
+        critics: vec![critic.clone()],
+        grip: None,
+        bc: None,
+    };
+    // Check the construction: the critic really outputs the intended atoms.
+    let mut z = vec![0.0f32; 4];
+    critic.forward(
+        &[0.0, a as f32],
+        1,
+        &mut crate::nn::Scratch::default(),
+        &mut z,
+    );
+    for (got, want) in z.iter().zip(&risky) {
+        assert!((*got as f64 - want).abs() < 1e-3, "{z:?}");
+    }
+    let cands = [a as f32, -a as f32];
+    let mut p = crate::Policy::new(&cfg, w.clone(), 0).unwrap();
+    assert_eq!(
+        p.pick_among(&[0.0], &cands).unwrap(),
+        1,
+        "tau_th 0.5 must pick the safe action"
+    );
+    let mean_cfg = AgentConfig { tau_th: 1.0, ..cfg };
+    let mut p = crate::Policy::new(&mean_cfg, w, 0).unwrap();
+    assert_eq!(
+        p.pick_among(&[0.0], &cands).unwrap(),
+        0,
+        "the plain mean prefers the risky one"
+    );
+}
+
+#[test]
+fn agent_and_policy_can_move_to_another_thread() {
+    fn is_send<T: Send>() {}
+    is_send::<Agent>();
+    is_send::<crate::Policy>();
+    is_send::<crate::Learner>();
+}
