@@ -142,6 +142,21 @@ const BEHIND: f64 = 0.07;
 const EXPERT_TOL: f64 = 0.012;
 /// Push phase: the TCP's lateral offset from the box-to-pad line stays below this.
 const LAT_TOL: f64 = 0.015;
+/// A box this close (xy) to another box's pre-push point blocks the pusher's descent
+/// (pusher half width 2.5 cm + box half diagonal 2.8 cm).
+const BLOCKED: f64 = 0.055;
+/// Closest (xy distance from the base) the TCP gets to the floor pointing down (measured:
+/// 0.28 m straight ahead), with a margin.
+const MIN_REACH: f64 = 0.29;
+/// The expert keeps its xy goals this far inside the safety workspace.
+const REACH_MARGIN: f64 = 0.02;
+const BOX_HALF_DIAG: f64 = HALF * std::f64::consts::SQRT_2;
+/// Closed-gripper half extents (xy) at box height, measured by contact.
+const PUSHER_HALF: [f64; 2] = [0.011, 0.025];
+/// Staging points: in front of each pad (x), from where a straight +x push reaches it.
+const STAGING_X: f64 = 0.47;
+/// A box this close to its staging point counts as staged.
+const STAGING_TOL: f64 = 0.02;
 /// Above the pre-push point within this xy distance: descend.
 const NEAR_PRE: f64 = 0.012;
 
@@ -217,6 +232,84 @@ fn layout_ok(b: &[DVec2; N_BOXES]) -> bool {
     true
 }
 
+/// How far the closed gripper reaches from the TCP in direction `u` (xy).
+fn pusher_support(u: DVec2) -> f64 {
+    PUSHER_HALF[0] * u.x.abs() + PUSHER_HALF[1] * u.y.abs()
+}
+
+/// `p` clamped (xy) into the safety workspace less `REACH_MARGIN`, and out of the region
+/// near the base the arm cannot reach low with the gripper pointing down.
+fn clamp_reach(p: DVec2) -> DVec2 {
+    let w = SPEC.safety.workspace;
+    let m = REACH_MARGIN;
+    let p = p.clamp(
+        DVec2::new(w.min[0] + m, w.min[1] + m),
+        DVec2::new(w.max[0] - m, w.max[1] - m),
+    );
+    let r = p.length();
+    if r < MIN_REACH && r > 1e-9 {
+        p * (MIN_REACH / r)
+    } else {
+        p
+    }
+}
+
+/// The TCP (xy) is behind box `b` on its line to `goal`, close enough to push it.
+fn in_push_pose(tcp: DVec2, b: DVec2, goal: DVec2) -> bool {
+    let u = (goal - b).normalize_or_zero();
+    let rel = tcp - b;
+    let along = rel.dot(u);
+    along < -0.015 && along > -(BEHIND + 0.025) && rel.dot(u.perp()).abs() < LAT_TOL
+}
+
+/// One box's next push, planned from the box positions alone.
+#[derive(Clone, Copy, Debug)]
+struct Push {
+    /// Where this push takes the box: its pad, or a staging point in front of the pad when
+    /// the straight way is blocked.
+    goal: DVec2,
+    /// Where the pusher comes down: behind the box, opposite `goal`, inside the workspace.
+    pre: DVec2,
+    /// The pusher clears the box at `pre` (false when the workspace edge cuts it off).
+    reachable: bool,
+    /// No other box where the pusher comes down.
+    pre_free: bool,
+    /// No other box in the corridor the box sweeps on its way to `goal`.
+    path_free: bool,
+}
+
+fn plan(boxes: &[DVec2; N_BOXES], i: usize) -> Push {
+    let b = boxes[i];
+    let others = || (0..N_BOXES).filter(move |&j| j != i).map(|j| boxes[j]);
+    let push_to = |goal: DVec2| {
+        let u = (goal - b).normalize_or_zero();
+        let pre = clamp_reach(b - u * BEHIND);
+        Push {
+            goal,
+            pre,
+            reachable: (b - pre).dot(u) > BOX_HALF_DIAG + pusher_support(u) + 0.003,
+            pre_free: others().all(|o| (o - pre).length() >= BLOCKED),
+            path_free: others().all(|o| seg_dist(o, b, goal) >= CORRIDOR_CLEAR),
+        }
+    };
+    // The pad itself; else a staging point in front of the pad; else back out to the
+    // staging line first (a box wedged between the pads).
+    let direct = push_to(target(i));
+    if direct.path_free {
+        return direct;
+    }
+    let detours = [
+        DVec2::new(STAGING_X, TARGETS[i][1]),
+        DVec2::new(STAGING_X, b.y),
+    ];
+    detours
+        .into_iter()
+        .filter(|&g| (g - b).length() > STAGING_TOL)
+        .map(push_to)
+        .find(|p| p.reachable && p.pre_free && p.path_free)
+        .unwrap_or(direct)
+}
+
 /// A layout that satisfies `layout_ok`, used if sampling ever runs out of tries.
 const FALLBACK: [[f64; 2]; N_BOXES] = [[0.40, -0.15], [0.40, 0.0], [0.40, 0.15]];
 
@@ -286,26 +379,40 @@ impl Task for ArrangeBoxes {
     fn expert(&self, obs: &[f32], action: &mut [f32]) {
         let o = Reader::new(obs, &SPEC);
         let tcp = o.vec3("p_tcp");
-        let boxes = o.slice("p_box");
-        let box_xy = |i: usize| DVec2::new(boxes[6 * i] as f64, boxes[6 * i + 1] as f64);
-        let Some(i) = (0..N_BOXES).find(|&i| dist_to_target(i, box_xy(i)) > EXPERT_TOL) else {
+        let p_box = o.slice("p_box");
+        let box_xy = |i: usize| DVec2::new(p_box[6 * i] as f64, p_box[6 * i + 1] as f64);
+        let boxes: [DVec2; N_BOXES] = std::array::from_fn(box_xy);
+        let plans: [Push; N_BOXES] = std::array::from_fn(|i| plan(&boxes, i));
+        let open = |i: usize| dist_to_target(i, boxes[i]) > EXPERT_TOL && plans[i].reachable;
+        let low = tcp.z < Z_LOW;
+        // Keep pushing the box the pusher is already lined up behind; else prefer a box
+        // that can be pushed now without disturbing the others.
+        let engaged = |i: usize| low && in_push_pose(tcp.truncate(), boxes[i], plans[i].goal);
+        let pick = |ok: &dyn Fn(&Push) -> bool| (0..N_BOXES).find(|&i| open(i) && ok(&plans[i]));
+        let chosen = (0..N_BOXES)
+            .find(|&i| open(i) && engaged(i))
+            .or_else(|| pick(&|p| p.pre_free && p.path_free))
+            .or_else(|| pick(&|p| p.pre_free))
+            .or_else(|| pick(&|_| true));
+        let Some(i) = chosen else {
+            // Nothing left that can be pushed: wait at travel height.
             action.fill(0.0);
+            action[2] = ((Z_TRAVEL - tcp.z) / POS_STEP).clamp(-1.0, 1.0) as f32;
             return;
         };
-        let b = box_xy(i);
-        let to = target(i) - b;
+        let Push { goal, pre, .. } = plans[i];
+        let b = boxes[i];
+        let to = goal - b;
         let d = to.length();
         let u = to / d;
         let n = u.perp();
         let rel = tcp.truncate() - b;
         let along = rel.dot(u);
         let lat = rel.dot(n);
-        let pre = b - u * BEHIND;
         let to_pre = pre - tcp.truncate();
-        let low = tcp.z < Z_LOW;
 
         // Commanded displacement this step (metres).
-        let step = if low && along < -0.015 && along > -(BEHIND + 0.025) && lat.abs() < LAT_TOL {
+        let step = if engaged(i) {
             // Push: along the box-to-pad line, slowing near the pad, steering the TCP back
             // onto the line through the box centre.
             let speed = d.clamp(0.008, 0.025);
@@ -321,7 +428,9 @@ impl Task for ArrangeBoxes {
         } else {
             to_pre.extend(Z_TRAVEL - tcp.z)
         };
-        let a = step / POS_STEP * 1.5;
+        // Never ask for a TCP position outside the workspace (less a margin).
+        let tcp_goal = clamp_reach((tcp + step).truncate()).extend(tcp.z + step.z);
+        let a = (tcp_goal - tcp) / POS_STEP * 1.5;
         for k in 0..3 {
             action[k] = (a[k] as f32).clamp(-1.0, 1.0);
         }
