@@ -205,3 +205,36 @@ fn disturbance_fires_for_n_noise_steps() {
     assert!((3..=SPEC.episode_len / 3 + 1).contains(&first), "{first}");
     assert!(disturbed.windows(2).all(|w| w[1] == w[0] + 1));
 }
+
+#[test]
+fn expert_leaves_an_unreachable_box_alone_without_violations() {
+    let mut env = Env::new(EnvConfig::new(TaskId::ArrangeBoxes, 4)).expect("env");
+    env.reset();
+    // Box 0 pushed past its pad to the workspace edge: getting behind it would take the TCP
+    // out of the workspace.
+    let mut poses: [DVec3; N_BOXES] = std::array::from_fn(|i| {
+        let [x, y] = box_xy(env.obs(), i).map(f64::from);
+        DVec3::new(x, y, HALF)
+    });
+    poses[0] = DVec3::new(0.715, TARGETS[0][1], HALF);
+    place(env.sim_mut(), poses);
+    let mut a = [0.0f32; 3];
+    let mut last = None;
+    for _ in 0..SPEC.episode_len {
+        env.expert_action(&mut a);
+        let out = env.step(&a).expect("valid expert action");
+        assert_eq!(out.violation, None, "step {}", out.step);
+        last = Some(out);
+        if out.terminated || out.truncated {
+            break;
+        }
+    }
+    let out = last.expect("stepped");
+    assert!(out.truncated && !out.success);
+    // The other two boxes were still placed.
+    for (i, t) in TARGETS.iter().enumerate().skip(1) {
+        let [x, y] = box_xy(env.obs(), i).map(f64::from);
+        let d = ((x - t[0]).powi(2) + (y - t[1]).powi(2)).sqrt();
+        assert!(d < SUCCESS_TOL, "box {i} is {d} m from its pad");
+    }
+}

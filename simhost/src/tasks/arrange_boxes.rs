@@ -22,17 +22,32 @@
 //!
 //! Reset: box positions and yaws drawn from the episode rng (rejection sampling) in
 //! x in [0.34, 0.47], y in [-0.22, 0.22], with >= 8 cm between boxes, >= 9 cm from every pad,
-//! a push direction within 30 degrees of +x, and each box's push corridor (pre-push point to
-//! its pad) clear of the boxes still to be pushed and of the pads already filled.
+//! a push direction within 30 degrees of +x (a push much further off a finger face's normal
+//! leaves the friction cone and the box slides sideways off the line), and each box's push
+//! corridor (pre-push point to its pad) clear of the boxes still to be pushed and of the
+//! pads already filled.
 //!
 //! Disturbance: Gaussian action noise for N_noise steps from a random step
 //! (`DisturbanceKind::NoiseAtRandomStep`, applied by `Env`).
 //!
-//! Expert (Markovian, from the observation alone): works on the first box not within
-//! 1.2 cm of its pad; lifts to a travel height, moves above a pre-push point behind the box
-//! (opposite its pad), descends and pushes along the box-to-pad line while correcting the
-//! TCP's lateral offset from that line; re-aligns low when close behind the box, otherwise
-//! lifts again, so it never drags through the boxes already placed.
+//! Expert (Markovian: box choice and phase come from the observation alone). A box is done
+//! within 1.2 cm of its pad. For each open box it plans a push: straight to the pad if no
+//! other box lies in the corridor, else to a staging point in front of the pad
+//! (x = 0.47) or back out to that line, with a pre-push point 7 cm behind the box opposite
+//! the push. It keeps pushing the box the TCP is lined up behind, else takes the first box
+//! whose pre-push point and corridor are free. Phases: lift to travel height (fingertips
+//! ~5 cm up), move above the pre-push point, descend, push along the box-to-goal line
+//! (slowing near the goal) while steering the TCP back onto that line; re-align low when
+//! close behind the box, otherwise lift again, so it never drags through placed boxes.
+//! Its goals stay 2 cm inside the safety workspace and outside the zone near the base the
+//! arm cannot reach low (0.29 m); a box whose pre-push point falls outside is left alone.
+//!
+//! Figures (expert, 100 episodes per `EnvConfig` seed; tuned on seed 7, checked on 99 and
+//! 12345): 100 % success nominal and 100 % with the disturbance on each seed, no safety
+//! violations, 103-106 steps per episode nominal, 112-114 disturbed. From 100 scrambled
+//! states (boxes anywhere in x 0.30-0.66, y +-0.25) it succeeds in 74 %: boxes within
+//! ~0.33 m of the base cannot be pushed from behind, and boxes wedged between filled pads
+//! are not always worked free.
 
 use glam::{DQuat, DVec2, DVec3};
 use mujoco_rs::prelude::MjtObjBase;
@@ -47,7 +62,9 @@ use crate::task::{
 };
 
 pub const SCENE: &str = r#"<mujoco model="arrange-boxes">
-  <option timestep="0.002" noslip_iterations="5" noslip_tolerance="0"/>
+  <!-- No noslip pass (Pick-Cube needs it for grasps): pushing does not, and it costs
+       about a third of the step here. -->
+  <option timestep="0.002"/>
   <default>
     <default class="box">
       <geom type="box" size="0.02 0.02 0.02" mass="0.1"/>
