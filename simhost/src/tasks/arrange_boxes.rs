@@ -224,7 +224,7 @@ fn seg_dist(p: DVec2, a: DVec2, b: DVec2) -> f64 {
     (a + ab * t - p).length()
 }
 
-/// Whether box start positions give a layout the boxes can be pushed in in order 0, 1, 2
+/// Whether box start positions give a layout whose boxes can be pushed in the order 0, 1, 2
 /// (see the module doc).
 fn layout_ok(b: &[DVec2; N_BOXES]) -> bool {
     for i in 0..N_BOXES {
@@ -327,6 +327,19 @@ fn plan(boxes: &[DVec2; N_BOXES], i: usize) -> Push {
         .unwrap_or(direct)
 }
 
+/// Box start positions by rejection sampling; `None` if `MAX_TRIES` draws all fail.
+fn sample_layout(rng: &mut ChaCha8Rng) -> Option<[DVec2; N_BOXES]> {
+    (0..MAX_TRIES).find_map(|_| {
+        let cand: [DVec2; N_BOXES] = std::array::from_fn(|_| {
+            DVec2::new(
+                rng.random_range(X_RANGE.0..X_RANGE.1),
+                rng.random_range(Y_RANGE.0..Y_RANGE.1),
+            )
+        });
+        layout_ok(&cand).then_some(cand)
+    })
+}
+
 /// A layout that satisfies `layout_ok`, used if sampling ever runs out of tries.
 const FALLBACK: [[f64; 2]; N_BOXES] = [[0.40, -0.15], [0.40, 0.0], [0.40, 0.15]];
 
@@ -336,19 +349,7 @@ impl Task for ArrangeBoxes {
     }
 
     fn reset(&mut self, sim: &mut Sim, rng: &mut ChaCha8Rng) {
-        let mut pos = FALLBACK.map(DVec2::from_array);
-        for _ in 0..MAX_TRIES {
-            let cand: [DVec2; N_BOXES] = std::array::from_fn(|_| {
-                DVec2::new(
-                    rng.random_range(X_RANGE.0..X_RANGE.1),
-                    rng.random_range(Y_RANGE.0..Y_RANGE.1),
-                )
-            });
-            if layout_ok(&cand) {
-                pos = cand;
-                break;
-            }
-        }
+        let pos = sample_layout(rng).unwrap_or(FALLBACK.map(DVec2::from_array));
         let quarter = std::f64::consts::FRAC_PI_4;
         for (i, p) in pos.iter().enumerate() {
             // A cube looks the same every quarter turn: +-45 degrees covers all yaws.
@@ -455,5 +456,25 @@ impl Task for ArrangeBoxes {
 
     fn disturbance(&self) -> DisturbanceKind {
         DisturbanceKind::NoiseAtRandomStep
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn fallback_layout_is_valid() {
+        assert!(layout_ok(&FALLBACK.map(DVec2::from_array)));
+    }
+
+    #[test]
+    fn sampling_finds_layouts_quickly() {
+        for seed in 0..200 {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let layout = sample_layout(&mut rng).expect("a layout within MAX_TRIES");
+            assert!(layout_ok(&layout));
+        }
     }
 }
