@@ -72,14 +72,26 @@ impl Learner {
         Ok(())
     }
 
-    /// One update on a fresh 50/50 batch, or `None` while the buffers are too small.
+    /// One update on a fresh 50/50 batch, or `None` while the buffers are too small. IBRL
+    /// first spends `ibrl.bc_pretrain_steps` steps cloning its BC policy (stats are then the
+    /// default but for `actor_loss`, which holds the BC loss).
     pub fn train_step(&mut self) -> Result<Option<UpdateStats>, Error> {
         let have = self.buffers.online.len();
         if have < self.min_transitions.max(1) {
             return Ok(None);
         }
-        let size = self.agent.config().batch_size;
+        let cfg = self.agent.config();
+        let size = cfg.batch_size;
+        let pretrain = cfg.method == crate::Method::Ibrl
+            && self.agent.counters().bc_updates < cfg.ibrl.bc_pretrain_steps as u64;
         self.buffers.sample(&mut self.rng, size, &mut self.batch)?;
+        if pretrain {
+            let loss = self.agent.bc_update(&self.batch)?;
+            return Ok(Some(UpdateStats {
+                actor_loss: loss,
+                ..Default::default()
+            }));
+        }
         Ok(Some(self.agent.update(&self.batch)?))
     }
 
@@ -140,6 +152,35 @@ mod tests {
         assert_eq!(l.agent.counters().updates, 13); // from the 8th transition on
         assert_eq!(l.agent.act(&obs, Mode::Eval).unwrap(), eval);
         assert!(l.train_step().unwrap().is_some());
+        // IBRL pre-trains its BC policy before the first RL update.
+        let ibrl = AgentConfig {
+            method: crate::Method::Ibrl,
+            ibrl: crate::config::IbrlConfig {
+                bc_pretrain_steps: 3,
+            },
+            ..cfg.clone()
+        };
+        let dir2 = tempfile::tempdir().unwrap();
+        let mut li = Learner::open(dir2.path(), &ibrl).unwrap();
+        for _ in 0..8 {
+            let t = Transition {
+                obs: &obs,
+                action: &[0.1; 6],
+                gripper: 0,
+                reward: 0.0,
+                done: false,
+                next_obs: &obs,
+                flags: crate::flags::INTERVENTION,
+            };
+            li.observe(&t).unwrap();
+        }
+        for _ in 0..5 {
+            li.train_step().unwrap().unwrap();
+        }
+        assert_eq!(
+            (li.agent.counters().bc_updates, li.agent.counters().updates),
+            (3, 2)
+        );
         // Another config's checkpoint is refused rather than silently replaced.
         let other = AgentConfig { hidden: 32, ..cfg };
         assert!(Learner::open(dir.path(), &other).is_err());
