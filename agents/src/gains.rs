@@ -183,8 +183,12 @@ pub struct Agent {
 }
 
 impl Agent {
+    /// Builds the networks. Also calls [`crate::tune_allocator`] once per process: without it
+    /// glibc hands freed tensors back to the kernel and each update re-faults them (~10-20%).
     pub fn new(cfg: &AgentConfig) -> Result<Self, Error> {
         cfg.validate()?;
+        static TUNE: std::sync::Once = std::sync::Once::new();
+        TUNE.call_once(crate::tune_allocator);
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
         let (o, a, h) = (cfg.obs_dim, cfg.act_dim, cfg.hidden);
         let actor = Mlp::new("actor", o, h, 2 * a, &mut rng)?;

@@ -66,8 +66,8 @@ pub enum Error {
 
 /// Keeps freed memory in the process heap instead of returning it to the kernel (glibc
 /// `mallopt`). candle allocates a fresh buffer for every tensor; with glibc's defaults each
-/// update re-faults ~20% of its time in page faults and zeroing of fresh pages. Process-wide:
-/// call it once at start-up of a learner or benchmark binary. No-op off glibc.
+/// update re-faults ~20% of its time in page faults and zeroing of fresh pages. Process-wide;
+/// [`Agent::new`] calls it once, so binaries need not. No-op off glibc.
 pub fn tune_allocator() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
