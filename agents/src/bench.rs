@@ -206,7 +206,7 @@ pub fn run_learner_bench(opts: &BenchOptions, run_dir: &Path) -> Result<BenchRep
 
     Ok(BenchReport {
         implementation: "agents (candle 0.11.1, fused ops)".into(),
-        threads: candle_core::utils::get_num_threads(),
+        threads: crate::threads(),
         updates_per_s: 1.0 / upd_med,
         update_ms_p50: upd_med * 1e3,
         update_ms_p99: upd_p99 * 1e3,

@@ -64,6 +64,13 @@ pub enum Error {
     MissingGradient(String),
 }
 
+/// Threads for gemm and the row-parallel kernels: candle's count (`RAYON_NUM_THREADS`, else
+/// the CPU count), read once; the environment lookup costs ~1 us and ran ~80 times per update.
+pub fn threads() -> usize {
+    static N: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *N.get_or_init(candle_core::utils::get_num_threads)
+}
+
 /// Keeps freed memory in the process heap instead of returning it to the kernel (glibc
 /// `mallopt`). candle allocates a fresh buffer for every tensor; with glibc's defaults each
 /// update re-faults ~20% of its time in page faults and zeroing of fresh pages. Process-wide;

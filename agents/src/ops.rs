@@ -52,7 +52,7 @@ fn row_threads(rows: usize) -> usize {
     if rows < 128 {
         1
     } else {
-        candle_core::utils::get_num_threads().min(rows / 64).max(1)
+        crate::threads().min(rows / 64).max(1)
     }
 }
 
