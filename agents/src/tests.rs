@@ -575,3 +575,63 @@ fn agent_and_policy_can_move_to_another_thread() {
     is_send::<crate::Policy>();
     is_send::<crate::Learner>();
 }
+
+/// End to end through `Learner` (buffers, 50/50 sampling, updates, pessimistic exploration):
+/// a 1-D reach task with only a sparse success reward (+10 when x > 0.8, at most 12 steps,
+/// x += 0.25 a). Random actions rarely succeed; GAINS must learn to push right.
+#[test]
+fn gains_learns_a_sparse_reward_reach_through_the_learner() {
+    let cfg = AgentConfig {
+        obs_dim: 1,
+        act_dim: 1,
+        gripper_actions: 0,
+        hidden: 32,
+        batch_size: 64,
+        learning_rate: 1e-3,
+        online_capacity: 10_000,
+        intervention_capacity: 10,
+        ..small(Method::Gains)
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let mut l = crate::Learner::open(dir.path(), &cfg).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let run = |l: &mut crate::Learner, rng: &mut ChaCha8Rng, mode: Mode, learn: bool| -> bool {
+        let mut x = rng.random_range(-0.1..0.1f32);
+        for t in 0..12 {
+            let a = l.agent.act(&[x], mode).unwrap().action[0];
+            let x2 = (x + 0.25 * a).clamp(-1.0, 1.0);
+            let success = x2 > 0.8;
+            if learn {
+                let tr = crate::Transition {
+                    obs: &[x],
+                    action: &[a],
+                    gripper: 0,
+                    reward: if success { 10.0 } else { 0.0 },
+                    done: success || t == 11,
+                    next_obs: &[x2],
+                    flags: if success { flags::SUCCESS } else { 0 },
+                };
+                l.observe(&tr).unwrap();
+                l.train_step().unwrap();
+            }
+            x = x2;
+            if success {
+                return true;
+            }
+        }
+        false
+    };
+    let before = (0..20)
+        .filter(|_| run(&mut l, &mut rng, Mode::Eval, false))
+        .count();
+    for _ in 0..150 {
+        run(&mut l, &mut rng, Mode::Explore, true);
+    }
+    let after = (0..20)
+        .filter(|_| run(&mut l, &mut rng, Mode::Eval, false))
+        .count();
+    assert!(
+        after >= 18 && after > before,
+        "eval successes {before}/20 -> {after}/20"
+    );
+}
