@@ -175,6 +175,10 @@ pub struct AgentConfig {
     pub target_entropy: Option<f32>,
     /// Penalty on the discrete critic's reward when the gripper state changes.
     pub gripper_change_penalty: f32,
+    /// Exploration of the discrete action: with this probability a uniformly random one
+    /// instead of the Double-DQN argmax, which alone never tries an action it rates lower
+    /// (HIL-SERL leans on interventions for that). Not in the paper's table.
+    pub gripper_epsilon: f32,
     pub online_capacity: usize,
     pub intervention_capacity: usize,
     /// Fraction of each batch drawn from the intervention buffer (HIL-SERL's 50/50).
@@ -208,6 +212,7 @@ impl Default for AgentConfig {
             init_temperature: 1.0,
             target_entropy: None,
             gripper_change_penalty: 0.05,
+            gripper_epsilon: 0.1,
             online_capacity: 1_000_000,
             intervention_capacity: 1_000_000,
             intervention_fraction: 0.5,
@@ -274,9 +279,15 @@ impl AgentConfig {
         if self.distributional() && self.drop_per_critic >= self.quantiles {
             return bad("drop_per_critic must be below quantiles");
         }
-        if !(0.0..=1.0).contains(&self.tau_th) || !(0.0..=1.0).contains(&self.intervention_fraction)
+        if [
+            self.tau_th,
+            self.intervention_fraction,
+            self.gripper_epsilon,
+        ]
+        .iter()
+        .any(|v| !(0.0..=1.0).contains(v))
         {
-            return bad("tau_th and intervention_fraction must lie in [0, 1]");
+            return bad("tau_th, intervention_fraction and gripper_epsilon must lie in [0, 1]");
         }
         if self.gripper_actions == 1 {
             return bad("gripper_actions must be 0 (none) or at least 2");

@@ -14,7 +14,7 @@
 //! inference copy the learner publishes to the actor.
 
 use candle_core::{Device, Tensor, Var, backprop::GradStore};
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::Error;
@@ -914,6 +914,7 @@ pub struct Policy {
     z: Vec<Vec<f32>>,
     score: Vec<f32>,
     grip_q: Vec<f32>,
+    grip_epsilon: f32,
 }
 
 impl Policy {
@@ -952,6 +953,7 @@ impl Policy {
             z: vec![vec![0.0; n * cfg.atoms()]; m],
             score: vec![0.0; n],
             grip_q: vec![0.0; cfg.gripper_actions],
+            grip_epsilon: cfg.gripper_epsilon,
             w,
         })
     }
@@ -978,7 +980,13 @@ impl Policy {
         self.w
             .actor
             .forward(obs, 1, &mut self.scratch, &mut self.head);
-        let gripper = self.gripper(obs);
+        let mut gripper = self.gripper(obs);
+        if mode == Mode::Explore
+            && let Some(g) = gripper.as_mut()
+            && self.rng.random::<f32>() < self.grip_epsilon
+        {
+            *g = self.rng.random_range(0..self.grip_q.len() as u32);
+        }
         if mode == Mode::Eval {
             let action = self.head[..a].iter().map(|m| m.tanh()).collect();
             return Ok(Decision { action, gripper });

@@ -635,3 +635,24 @@ fn gains_learns_a_sparse_reward_reach_through_the_learner() {
         "eval successes {before}/20 -> {after}/20"
     );
 }
+
+#[test]
+fn discrete_action_explores_epsilon_greedily_and_evaluates_greedily() {
+    let grips = |eps: f32, mode: Mode| {
+        let cfg = AgentConfig {
+            gripper_epsilon: eps,
+            ..small(Method::Gains)
+        };
+        let agent = Agent::new(&cfg).unwrap();
+        let mut p = crate::Policy::new(&cfg, agent.weights().unwrap(), 3).unwrap();
+        let obs = vec![0.1f32; cfg.obs_dim];
+        (0..200)
+            .map(|_| p.act(&obs, mode).unwrap().gripper.unwrap())
+            .collect::<Vec<u32>>()
+    };
+    let distinct = |v: &[u32]| v.iter().collect::<std::collections::BTreeSet<_>>().len();
+    // The same observation: a greedy head always answers the same.
+    assert_eq!(distinct(&grips(0.0, Mode::Explore)), 1);
+    assert_eq!(distinct(&grips(1.0, Mode::Eval)), 1);
+    assert_eq!(distinct(&grips(1.0, Mode::Explore)), 2);
+}

@@ -13,7 +13,7 @@ use std::time::Instant;
 
 use agents::{Agent, AgentConfig, Batch, Method, Mode, Policy, ReplayBuffers, Transition, flags};
 use anyhow::{Context, Result, bail};
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use simhost::{Env, EnvConfig, RewardMode, TaskId};
@@ -43,9 +43,6 @@ pub struct TrainOptions {
     /// The acting policy takes the learner's weights every this many updates, as an
     /// asynchronous actor would (a weight snapshot per step would dominate the run time).
     pub sync_every: u64,
-    /// Epsilon-greedy exploration of the discrete (gripper) action: the Double-DQN critic's
-    /// argmax never tries closing on its own without interventions to learn from.
-    pub grip_epsilon: f64,
     pub out: PathBuf,
     pub agent: AgentConfig,
 }
@@ -240,10 +237,7 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                     policy = snapshot_policy(&agent, opt.seed ^ updates)?;
                     policy_version = updates;
                 }
-                let mut d = policy.act(&obs, Mode::Explore)?;
-                if d.gripper.is_some() && rng.random_bool(opt.grip_epsilon) {
-                    d.gripper = Some(rng.random_range(0..2));
-                }
+                let d = policy.act(&obs, Mode::Explore)?;
                 to_env_action(&d, &mut action);
             }
             let o = env.step(&action)?;
@@ -376,7 +370,7 @@ fn write_config(opt: &TrainOptions) -> Result<()> {
     let train = format!(
         "[train]\nmode = \"in-process\"\ntask = \"{}\"\nmethod = \"{}\"\nseed = {}\nsteps = {}\n\
          reward = \"{:?}\"\noperator = \"{}\"\nwarmup = {}\nutd = {}\neval_every = {}\n\
-         eval_trials = {}\nsync_every = {}\ngrip_epsilon = {}\n\n[agent]\n",
+         eval_trials = {}\nsync_every = {}\n\n[agent]\n",
         opt.task,
         opt.method.as_str(),
         opt.seed,
@@ -391,7 +385,6 @@ fn write_config(opt: &TrainOptions) -> Result<()> {
         opt.eval_every,
         opt.eval_trials,
         opt.sync_every,
-        opt.grip_epsilon,
     );
     let path = opt.out.join("config.toml");
     std::fs::write(&path, train + &opt.agent.to_toml_string()?)

@@ -107,9 +107,9 @@ struct TrainArgs {
     /// Updates between weight snapshots taken by the acting policy.
     #[arg(long, default_value_t = 50)]
     sync_every: u64,
-    /// Probability of a random gripper action while exploring.
+    /// Probability of a random gripper action while exploring (the agent's `gripper_epsilon`).
     #[arg(long, default_value_t = 0.1)]
-    grip_epsilon: f64,
+    grip_epsilon: f32,
     /// Run directory (default runs/<task>-<method>-s<seed>).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -189,8 +189,10 @@ fn train(a: TrainArgs) -> Result<()> {
         eval_every: a.eval_every.max(1),
         eval_trials: a.eval_trials,
         sync_every: a.sync_every.max(1),
-        grip_epsilon: a.grip_epsilon.clamp(0.0, 1.0),
-        agent: inprocess::agent_config_for(a.task, method, a.seed)?,
+        agent: agents::AgentConfig {
+            gripper_epsilon: a.grip_epsilon,
+            ..inprocess::agent_config_for(a.task, method, a.seed)?
+        },
         out: out.clone(),
     };
     let report = inprocess::train(&opt, |p| {
