@@ -322,8 +322,7 @@ impl Sim {
     }
 
     /// One control period: the controller tracks `target` for every substep; the safety
-    /// facts are the worst over all substeps. `pre_substep` may perturb the plant (e.g. a
-    /// disturbance force); pass `|_| {}` for none.
+    /// facts are the worst over all substeps.
     pub fn control_step(&mut self, target: &PoseTarget, facts: &mut SafetyFacts) {
         self.control_step_with(target, facts, N_SUBSTEPS);
     }

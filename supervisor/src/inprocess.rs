@@ -200,7 +200,17 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
     let (mut steps, mut updates, mut episodes, mut interv_steps, mut violations) =
         (0u64, 0u64, 0u64, 0u64, 0u64);
     let mut curve = Vec::new();
-    let mut pending: Option<Pending> = None;
+    // One transition held back, its buffers reused step to step.
+    let mut pending = Pending {
+        obs: vec![0.0; spec.obs_dim()],
+        action: vec![0.0; n_cont],
+        gripper: 0,
+        reward: 0.0,
+        done: false,
+        next_obs: vec![0.0; spec.obs_dim()],
+        flags: 0,
+    };
+    let mut has_pending = false;
     let mut policy = snapshot_policy(&agent, opt.seed)?;
     let mut policy_version = 0u64;
     let mut last = agents::UpdateStats::default();
@@ -222,11 +232,12 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                 since_best = 0;
                 intervening = true;
             }
-            if let Some(mut p) = pending.take() {
+            if has_pending {
+                let p = &mut pending;
                 if intervening && p.flags & flags::INTERVENTION == 0 && !p.done {
                     p.flags |= flags::PRE_INTERVENTION;
                 }
-                store(&mut buffers, &p)?;
+                store(&mut buffers, p)?;
             }
             if intervening {
                 env.expert_action(&mut action);
@@ -282,18 +293,18 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                 (Some(_), RewardMode::SparseTimePenalty) => simhost::env::TIME_PENALTY,
                 _ => o.reward,
             };
-            pending = Some(Pending {
-                obs: obs.clone(),
-                action: action[..n_cont].to_vec(),
-                gripper: discrete as u32,
-                reward: task_reward,
-                // Dense rewards pay every step the cube stays lifted: ending the return at a
-                // success would teach the agent to hover below it. Bootstrap through success
-                // there; sparse +10 successes are terminal as in the paper.
-                done: o.violation.is_some() || (o.terminated && opt.reward != RewardMode::Dense),
-                next_obs: env.obs().to_vec(),
-                flags: f,
-            });
+            pending.obs.copy_from_slice(&obs);
+            pending.action.copy_from_slice(&action[..n_cont]);
+            pending.gripper = discrete as u32;
+            pending.reward = task_reward;
+            // Dense rewards pay every step the cube stays lifted: ending the return at a
+            // success would teach the agent to hover below it. Bootstrap through success
+            // there; sparse +10 successes are terminal as in the paper.
+            pending.done =
+                o.violation.is_some() || (o.terminated && opt.reward != RewardMode::Dense);
+            pending.next_obs.copy_from_slice(env.obs());
+            pending.flags = f;
+            has_pending = true;
             obs.copy_from_slice(env.obs());
 
             if steps >= opt.warmup {
@@ -342,8 +353,8 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
             }
         }
     }
-    if let Some(p) = pending.take() {
-        store(&mut buffers, &p)?;
+    if has_pending {
+        store(&mut buffers, &pending)?;
     }
     save_checkpoint(&agent, &opt.out)?;
     Ok(TrainReport {
