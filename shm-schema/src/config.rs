@@ -1,0 +1,230 @@
+//! The run's configuration: one TOML file (`<run>/config.toml`) that the supervisor resolves
+//! (defaults from the paper, then `--config FILE`, then flags) and every process reads.
+//! Unknown keys are an error, so a typo never silently falls back to a default.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Mode {
+    /// The simulator waits for each command: reproducible, as fast as the machine allows.
+    #[default]
+    Lockstep,
+    /// Fixed control rate with deadlines (humans, robots).
+    Realtime,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum WeightSwap {
+    /// Swap in new weights at the next step boundary after they arrive.
+    #[default]
+    Step,
+    /// Only at episode ends (LeRobot's behaviour).
+    Episode,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunSection {
+    /// Service prefix of this run (unique per run; letters, digits, '-', '_').
+    pub prefix: String,
+    /// Numeric run id carried in every message.
+    pub run_id: u64,
+    pub task: String,
+    pub method: String,
+    pub seed: u64,
+    /// Environment steps to train for.
+    pub steps: u64,
+    pub mode: Mode,
+    /// sparse | sparse-time-penalty | dense
+    pub reward: String,
+    /// Disturbances in training episodes.
+    pub disturb: bool,
+}
+
+impl Default for RunSection {
+    fn default() -> Self {
+        Self {
+            prefix: "run".into(),
+            run_id: 1,
+            task: "pick-cube".into(),
+            method: "gains".into(),
+            seed: 1,
+            steps: 5000,
+            mode: Mode::Lockstep,
+            reward: "sparse".into(),
+            disturb: false,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActorSection {
+    pub weight_swap: WeightSwap,
+    /// Lockstep only: wait before acting while the learner is more than this many updates
+    /// behind `utd × stored transitions` (0 = never wait). Keeps the update-to-data ratio of
+    /// a lockstep run independent of machine speed, so runs are comparable.
+    pub max_update_lag: u64,
+}
+
+impl Default for ActorSection {
+    fn default() -> Self {
+        Self {
+            weight_swap: WeightSwap::Step,
+            max_update_lag: 50,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnerSection {
+    /// Updates per stored transition.
+    pub utd: u32,
+    /// Transitions stored before the first update.
+    pub warmup: u64,
+    /// Publish weights every this many updates.
+    pub publish_every: u64,
+    /// Write a checkpoint every this many updates (and at shutdown).
+    pub checkpoint_every: u64,
+}
+
+impl Default for LearnerSection {
+    fn default() -> Self {
+        Self {
+            utd: 1,
+            warmup: 500,
+            publish_every: 10,
+            checkpoint_every: 500,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TeleopSection {
+    /// rule | none (human devices and simulated operators come with their own presets).
+    pub operator: String,
+    /// Rule: steps without a new best progress before the expert takes over.
+    pub patience: u32,
+    /// Rule: steps the expert keeps control.
+    pub hold: u32,
+}
+
+impl Default for TeleopSection {
+    fn default() -> Self {
+        Self {
+            operator: "rule".into(),
+            patience: 5,
+            hold: 10,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WatchdogSection {
+    /// Real-time: how long after a frame the command may come (ms; 0 = one control period).
+    pub deadline_ms: u64,
+    /// Real-time: consecutive missed deadlines that latch an e-stop.
+    pub estop_after_misses: u32,
+    /// A process whose heartbeat is older than this is reported lost.
+    pub heartbeat_timeout_ms: u64,
+}
+
+impl Default for WatchdogSection {
+    fn default() -> Self {
+        Self {
+            deadline_ms: 0,
+            estop_after_misses: 5,
+            heartbeat_timeout_ms: 3000,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SupervisorSection {
+    /// Restarts allowed per process within `restart_window_s`; one more stops the run.
+    pub max_restarts: u32,
+    pub restart_window_s: u64,
+    /// First restart delay; doubles per restart in the window.
+    pub backoff_ms: u64,
+    /// Evaluation trials after training (0 = none).
+    pub eval_trials: u32,
+}
+
+impl Default for SupervisorSection {
+    fn default() -> Self {
+        Self {
+            max_restarts: 3,
+            restart_window_s: 60,
+            backoff_ms: 200,
+            eval_trials: 100,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    pub run: RunSection,
+    pub actor: ActorSection,
+    pub learner: LearnerSection,
+    pub teleop: TeleopSection,
+    pub watchdog: WatchdogSection,
+    pub supervisor: SupervisorSection,
+    /// `agents::AgentConfig`, resolved for the task by the supervisor.
+    pub agent: toml::Table,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("reading {path}: {source}")]
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("{path}: {msg}")]
+    Parse { path: String, msg: String },
+}
+
+impl RunConfig {
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::parse(&text).map_err(|msg| ConfigError::Parse {
+            path: path.display().to_string(),
+            msg,
+        })
+    }
+
+    pub fn parse(text: &str) -> Result<Self, String> {
+        toml::from_str(text).map_err(|e| e.to_string())
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a RunConfig always serialises")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trips_and_refuses_unknown_keys() {
+        let c = RunConfig::default();
+        assert_eq!(RunConfig::parse(&c.to_toml()).unwrap(), c);
+        let err = RunConfig::parse("[learner]\nutdd = 3\n").unwrap_err();
+        assert!(err.contains("utdd"), "{err}");
+        let err = RunConfig::parse("[run]\nmode = \"fast\"\n").unwrap_err();
+        assert!(err.contains("fast") || err.contains("variant"), "{err}");
+    }
+}
