@@ -13,3 +13,4 @@ pub use env::{Env, EnvConfig, RewardMode, StepOutcome};
 pub use task::{TaskId, TaskSpec};
 pub mod bench;
 pub mod expert;
+pub mod process;

@@ -1,0 +1,7 @@
+//! The simhost process: `gains-simhost --run DIR` (started by the supervisor).
+fn main() {
+    shm_schema::process::main(
+        shm_schema::Role::Simhost,
+        simhost::process::run::<iceoryx2::prelude::ipc::Service>,
+    )
+}

@@ -1,0 +1,7 @@
+//! The teleop process: `gains-teleop --run DIR` (started by the supervisor).
+fn main() {
+    shm_schema::process::main(
+        shm_schema::Role::Teleop,
+        teleop::run::<iceoryx2::prelude::ipc::Service>,
+    )
+}
