@@ -957,6 +957,7 @@ pub fn wait<S: Service>(l: &Listener<S>, timeout: Duration) -> Result<bool, Sche
 /// Removes the shared-memory resources of every dead gains node (a crashed run). Returns how
 /// many dead nodes were cleaned.
 pub fn clean_stale() -> Result<usize, SchemaError> {
+    set_log_level_from_env_or(LogLevel::Error);
     let mut dead = Vec::new();
     Node::<ipc::Service>::list(Config::global_config(), |state| {
         if let NodeState::Dead(view) = state {
@@ -976,6 +977,7 @@ pub fn clean_stale() -> Result<usize, SchemaError> {
 
 /// Names of the live (ipc) services of a run, for tests and `gains status`.
 pub fn services_of(prefix: &str) -> Result<Vec<String>, SchemaError> {
+    set_log_level_from_env_or(LogLevel::Error);
     let want = format!("gains/{prefix}/");
     let mut out = Vec::new();
     ipc::Service::list(Config::global_config(), |s| {
@@ -991,6 +993,7 @@ pub fn services_of(prefix: &str) -> Result<Vec<String>, SchemaError> {
 
 /// Nodes of a run (alive or dead), by node name, for tests and `gains status`.
 pub fn nodes_of(prefix: &str) -> Result<Vec<(String, bool)>, SchemaError> {
+    set_log_level_from_env_or(LogLevel::Error);
     let want = format!("gains-{prefix}-");
     let mut out = Vec::new();
     Node::<ipc::Service>::list(Config::global_config(), |state| {

@@ -120,10 +120,62 @@ fn snapshot_policy(agent: &Agent, seed: u64) -> Result<Policy> {
     Ok(Policy::new(agent.config(), agent.weights()?, seed)?)
 }
 
+#[derive(Clone, Debug, Serialize)]
+pub struct EvalReport {
+    pub success_rate: f64,
+    pub violation_rate: f64,
+    pub mean_episode_len: f64,
+    pub trials: u32,
+}
+
+/// Evaluates a run directory's newest checkpoint (multi-process or in-process run):
+/// deterministic policy, no intervention, safety enforced.
+pub fn evaluate_run(run: &Path, trials: u32, seed: u64, disturb: bool) -> Result<EvalReport> {
+    let cfg_path = run.join("config.toml");
+    let text = std::fs::read_to_string(&cfg_path)
+        .with_context(|| format!("reading {}", cfg_path.display()))?;
+    let table: toml::Table =
+        toml::from_str(&text).with_context(|| format!("parsing {}", cfg_path.display()))?;
+    let task = ["run", "train"]
+        .iter()
+        .find_map(|s| table.get(*s)?.get("task")?.as_str())
+        .context("the run's config names no task")?;
+    let task: TaskId = task.parse().map_err(anyhow::Error::msg)?;
+    let agent_table = table
+        .get("agent")
+        .and_then(|a| a.as_table())
+        .context("the run's config has no [agent] section")?;
+    let cfg = AgentConfig::from_toml_str(&agent_table.to_string())?;
+    let mut agent = Agent::new(&cfg)?;
+    let ck = run.join("checkpoints").join("latest.safetensors");
+    agent
+        .load(&ck)
+        .with_context(|| format!("loading {}", ck.display()))?;
+    let (success_rate, violation_rate, mean_episode_len) =
+        evaluate_with(&agent, task, seed, trials, disturb)?;
+    Ok(EvalReport {
+        success_rate,
+        violation_rate,
+        mean_episode_len,
+        trials,
+    })
+}
+
 fn evaluate(agent: &Agent, task: TaskId, seed: u64, trials: u32) -> Result<(f64, f64, f64)> {
+    evaluate_with(agent, task, seed, trials, false)
+}
+
+fn evaluate_with(
+    agent: &Agent,
+    task: TaskId,
+    seed: u64,
+    trials: u32,
+    disturb: bool,
+) -> Result<(f64, f64, f64)> {
     let mut policy = snapshot_policy(agent, seed)?;
     let mut cfg = EnvConfig::new(task, seed);
     cfg.reward = RewardMode::Sparse;
+    cfg.disturb = disturb;
     let mut env = Env::new(cfg)?;
     let mut action = vec![0.0f32; env.spec().action.dim()];
     let (mut succ, mut viol, mut len) = (0u32, 0u32, 0u64);

@@ -1,10 +1,11 @@
 //! `gains`: the one command line of the project.
 
 mod inprocess;
+mod launch;
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use simhost::{EnvConfig, RewardMode, TaskId};
 
@@ -25,9 +26,37 @@ enum Cmd {
     Expert(ExpertArgs),
     /// Train a method on a task (`--in-process`: env, agent and intervention rule in one process).
     Train(TrainArgs),
+    /// Evaluate the newest checkpoint of a run: deterministic policy, no intervention.
+    Eval(EvalArgs),
+    /// A live run's processes, rates, drop counters and weight versions.
+    Status(StatusArgs),
     /// Benchmarks that print figures (`--json`: one JSON value as the last line).
     #[command(subcommand)]
     Bench(Bench),
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    #[arg(long)]
+    run: PathBuf,
+    #[arg(long, default_value_t = 100)]
+    trials: u32,
+    #[arg(long, default_value_t = 1_000_003)]
+    seed: u64,
+    #[arg(long)]
+    disturb: bool,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct StatusArgs {
+    /// Run directory (default: the newest under runs/).
+    #[arg(long)]
+    run: Option<PathBuf>,
+    /// Seconds to listen to heartbeats.
+    #[arg(long, default_value_t = 1.0)]
+    listen: f64,
 }
 
 #[derive(Args)]
@@ -72,47 +101,64 @@ enum OperatorArg {
     Rule,
 }
 
+#[derive(Clone, Copy, ValueEnum, PartialEq)]
+enum ModeArg {
+    Lockstep,
+    Realtime,
+}
+
+/// Flags override `--config FILE`, which overrides the defaults (the paper's numbers).
 #[derive(Args)]
 struct TrainArgs {
-    /// Run everything in this process (the multi-process runtime is not built yet).
+    /// Run env, agent and intervention rule in this process (no IPC).
     #[arg(long)]
     in_process: bool,
-    #[arg(long, default_value = "pick-cube")]
-    task: TaskId,
-    #[arg(long, default_value = "gains", value_parser = parse_method)]
-    method: agents::Method,
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// Environment steps.
-    #[arg(long, default_value_t = 20_000)]
-    steps: u64,
-    #[arg(long, value_enum, default_value = "sparse")]
-    reward: RewardArg,
-    #[arg(long, value_enum, default_value = "rule")]
-    operator: OperatorArg,
-    #[arg(long, default_value_t = 5)]
-    patience: u32,
-    #[arg(long, default_value_t = 10)]
-    hold: u32,
+    /// A TOML file in the run config's format (see a run's config.toml).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    #[arg(long)]
+    task: Option<TaskId>,
+    #[arg(long, value_parser = parse_method)]
+    method: Option<agents::Method>,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Environment steps (default 5000; 20000 in-process).
+    #[arg(long)]
+    steps: Option<u64>,
+    #[arg(long, value_enum)]
+    reward: Option<RewardArg>,
+    #[arg(long, value_enum)]
+    operator: Option<OperatorArg>,
+    #[arg(long, value_enum)]
+    mode: Option<ModeArg>,
+    #[arg(long)]
+    patience: Option<u32>,
+    #[arg(long)]
+    hold: Option<u32>,
     /// Stored steps before the first update.
-    #[arg(long, default_value_t = 500)]
-    warmup: u64,
+    #[arg(long)]
+    warmup: Option<u64>,
     /// Updates per environment step.
-    #[arg(long, default_value_t = 1)]
-    utd: u32,
+    #[arg(long)]
+    utd: Option<u32>,
+    /// In-process: evaluate every this many steps.
     #[arg(long, default_value_t = 1000)]
     eval_every: u64,
-    #[arg(long, default_value_t = 20)]
-    eval_trials: u32,
-    /// Updates between weight snapshots taken by the acting policy.
+    /// Evaluation trials (in-process: per evaluation; multi-process: after training).
+    #[arg(long)]
+    eval_trials: Option<u32>,
+    /// In-process: updates between weight snapshots taken by the acting policy.
     #[arg(long, default_value_t = 50)]
     sync_every: u64,
     /// Probability of a random gripper action while exploring (the agent's `gripper_epsilon`).
-    #[arg(long, default_value_t = 0.1)]
-    grip_epsilon: f32,
+    #[arg(long)]
+    grip_epsilon: Option<f32>,
     /// Run directory (default runs/<task>-<method>-s<seed>).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// No live progress lines.
+    #[arg(long)]
+    quiet: bool,
     #[arg(long)]
     json: bool,
 }
@@ -154,44 +200,252 @@ struct BenchSimArgs {
 fn main() -> Result<()> {
     match Cli::parse().cmd {
         Cmd::Expert(a) => expert(a),
+        Cmd::Train(a) if a.in_process => train_in_process(a),
         Cmd::Train(a) => train(a),
+        Cmd::Eval(a) => eval(a),
+        Cmd::Status(a) => status(a),
         Cmd::Bench(Bench::Sim(a)) => bench_sim(a),
         Cmd::Bench(Bench::Learner(a)) => bench_learner(a),
     }
 }
 
+fn reward_mode(r: RewardArg) -> RewardMode {
+    match r {
+        RewardArg::Sparse => RewardMode::Sparse,
+        RewardArg::SparseTimePenalty => RewardMode::SparseTimePenalty,
+        RewardArg::Dense => RewardMode::Dense,
+    }
+}
+
+fn reward_name(r: RewardArg) -> &'static str {
+    match r {
+        RewardArg::Sparse => "sparse",
+        RewardArg::SparseTimePenalty => "sparse-time-penalty",
+        RewardArg::Dense => "dense",
+    }
+}
+
+/// Defaults, then `--config FILE`, then flags.
+fn resolve_config(a: &TrainArgs) -> Result<(shm_schema::config::RunConfig, PathBuf)> {
+    use shm_schema::config::{Mode, RunConfig};
+    let mut cfg = match &a.config {
+        Some(p) => RunConfig::load(p)?,
+        None => RunConfig::default(),
+    };
+    let r = &mut cfg.run;
+    if let Some(t) = a.task {
+        r.task = t.name().into();
+    }
+    if let Some(m) = a.method {
+        r.method = m.as_str().into();
+    }
+    if let Some(s) = a.seed {
+        r.seed = s;
+    }
+    if let Some(s) = a.steps {
+        r.steps = s;
+    }
+    if let Some(x) = a.reward {
+        r.reward = reward_name(x).into();
+    }
+    if let Some(m) = a.mode {
+        r.mode = match m {
+            ModeArg::Lockstep => Mode::Lockstep,
+            ModeArg::Realtime => Mode::Realtime,
+        };
+    }
+    if let Some(o) = a.operator {
+        cfg.teleop.operator = match o {
+            OperatorArg::None => "none".into(),
+            OperatorArg::Rule => "rule".into(),
+        };
+    }
+    if let Some(p) = a.patience {
+        cfg.teleop.patience = p;
+    }
+    if let Some(h) = a.hold {
+        cfg.teleop.hold = h;
+    }
+    if let Some(w) = a.warmup {
+        cfg.learner.warmup = w;
+    }
+    if let Some(u) = a.utd {
+        cfg.learner.utd = u;
+    }
+    if let Some(t) = a.eval_trials {
+        cfg.supervisor.eval_trials = t;
+    }
+    let task: TaskId = cfg.run.task.parse().map_err(anyhow::Error::msg)?;
+    let method = parse_method(&cfg.run.method).map_err(anyhow::Error::msg)?;
+    simhost::process::parse_reward(&cfg.run.reward)?;
+    // The agent for this task, then whatever the config file set in [agent].
+    let mut agent = inprocess::agent_config_for(task, method, cfg.run.seed)?;
+    if let Some(e) = a.grip_epsilon {
+        agent.gripper_epsilon = e;
+    }
+    let mut table: toml::Table = toml::from_str(&agent.to_toml_string()?)?;
+    for (k, v) in std::mem::take(&mut cfg.agent) {
+        table.insert(k, v);
+    }
+    // Sizes follow the task, whatever the file says.
+    agents::AgentConfig::from_toml_str(&table.to_string()).context("[agent]")?;
+    cfg.agent = table;
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)?
+        .as_nanos() as u64;
+    cfg.run.run_id = nanos ^ u64::from(std::process::id());
+    cfg.run.prefix = format!("r{:x}", cfg.run.run_id & 0xffff_ffff_ffff);
+    let out = a.out.clone().unwrap_or_else(|| {
+        PathBuf::from(format!(
+            "runs/{}-{}-s{}",
+            cfg.run.task, cfg.run.method, cfg.run.seed
+        ))
+    });
+    Ok((cfg, out))
+}
+
+/// `gains train`: the five processes under the supervisor, then an evaluation.
 fn train(a: TrainArgs) -> Result<()> {
-    if !a.in_process {
-        bail!(
-            "only `gains train --in-process` exists so far; the multi-process runtime is not built yet"
+    let (cfg, out) = resolve_config(&a)?;
+    if out.join("checkpoints").exists() || out.join("buffers").exists() {
+        // A fresh run: stale buffers or weights from an earlier run would mix in.
+        let _ = std::fs::remove_dir_all(out.join("buffers"));
+        let _ = std::fs::remove_dir_all(out.join("checkpoints"));
+        let _ = std::fs::remove_file(out.join("metrics.csv"));
+    }
+    std::fs::create_dir_all(&out)?;
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, stop.clone())?;
+    }
+    if !a.quiet {
+        println!(
+            "gains train: {} {} seed {}, {} steps, {:?}, operator {}, run dir {}",
+            cfg.run.task,
+            cfg.run.method,
+            cfg.run.seed,
+            cfg.run.steps,
+            cfg.run.mode,
+            cfg.teleop.operator,
+            out.display()
         );
     }
-    let method = a.method;
-    let out = a.out.unwrap_or_else(|| {
-        PathBuf::from(format!("runs/{}-{}-s{}", a.task, method.as_str(), a.seed))
-    });
+    let trials = cfg.supervisor.eval_trials;
+    let seed = cfg.run.seed;
+    let summary = launch::supervise(launch::Supervise {
+        run_dir: out.clone(),
+        cfg,
+        bin_dir: launch::bin_dir()?,
+        verbose: !a.quiet,
+        stop,
+        on_tick: None,
+    })?;
+    println!(
+        "trained: {} env steps, {} episodes ({} successes), intervention ratio {:.3}, {} updates, \
+         transitions sent {} / received {}, violations {}, vetoes {}, refused segments {}, {:.0} s",
+        summary.env_steps,
+        summary.episodes,
+        summary.successes,
+        summary.intervention_ratio,
+        summary.updates,
+        summary.transitions_sent,
+        summary.transitions_received,
+        summary.violations,
+        summary.vetoes,
+        summary.segments_refused,
+        summary.wall_s
+    );
+    let mut report = serde_json::to_value(&summary)?;
+    if trials > 0 {
+        let e = inprocess::evaluate_run(&out, trials, seed.wrapping_add(1_000_003), false)?;
+        println!(
+            "evaluation ({} trials, deterministic, no intervention): success {:.1} %, violations {:.1} %, mean episode length {:.1}",
+            e.trials,
+            100.0 * e.success_rate,
+            100.0 * e.violation_rate,
+            e.mean_episode_len
+        );
+        report["eval"] = serde_json::to_value(&e)?;
+    }
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    }
+    Ok(())
+}
+
+fn eval(a: EvalArgs) -> Result<()> {
+    let e = inprocess::evaluate_run(&a.run, a.trials, a.seed, a.disturb)?;
+    println!(
+        "{}: {} trials (seed {}, disturb {}): success {:.1} %, violations {:.1} %, mean episode length {:.1}",
+        a.run.display(),
+        e.trials,
+        a.seed,
+        a.disturb,
+        100.0 * e.success_rate,
+        100.0 * e.violation_rate,
+        e.mean_episode_len
+    );
+    if a.json {
+        println!("{}", serde_json::to_string(&e)?);
+    }
+    Ok(())
+}
+
+fn status(a: StatusArgs) -> Result<()> {
+    let run = match a.run {
+        Some(r) => r,
+        None => newest_run(std::path::Path::new("runs"))?,
+    };
+    print!(
+        "{}",
+        launch::status(&run, std::time::Duration::from_secs_f64(a.listen))?
+    );
+    Ok(())
+}
+
+fn newest_run(root: &std::path::Path) -> Result<PathBuf> {
+    let mut best: Option<(std::time::SystemTime, PathBuf)> = None;
+    for e in std::fs::read_dir(root).with_context(|| format!("reading {}", root.display()))? {
+        let p = e?.path();
+        let cfg = p.join("config.toml");
+        if let Ok(m) = cfg.metadata().and_then(|m| m.modified())
+            && best.as_ref().is_none_or(|(t, _)| m > *t)
+        {
+            best = Some((m, p));
+        }
+    }
+    best.map(|(_, p)| p)
+        .with_context(|| format!("no run under {}", root.display()))
+}
+
+fn train_in_process(a: TrainArgs) -> Result<()> {
+    let task = a.task.unwrap_or(TaskId::PickCube);
+    let method = a.method.unwrap_or(agents::Method::Gains);
+    let seed = a.seed.unwrap_or(0);
+    let out = a
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}-s{}", task, method.as_str(), seed)));
     let opt = inprocess::TrainOptions {
-        task: a.task,
+        task,
         method,
-        seed: a.seed,
-        steps: a.steps,
-        reward: match a.reward {
-            RewardArg::Sparse => RewardMode::Sparse,
-            RewardArg::SparseTimePenalty => RewardMode::SparseTimePenalty,
-            RewardArg::Dense => RewardMode::Dense,
-        },
-        intervention: (a.operator == OperatorArg::Rule).then_some(inprocess::InterventionRule {
-            patience: a.patience,
-            hold: a.hold,
-        }),
-        warmup: a.warmup,
-        utd: a.utd,
+        seed,
+        steps: a.steps.unwrap_or(20_000),
+        reward: reward_mode(a.reward.unwrap_or(RewardArg::Sparse)),
+        intervention: (a.operator.unwrap_or(OperatorArg::Rule) == OperatorArg::Rule).then_some(
+            inprocess::InterventionRule {
+                patience: a.patience.unwrap_or(5),
+                hold: a.hold.unwrap_or(10),
+            },
+        ),
+        warmup: a.warmup.unwrap_or(500),
+        utd: a.utd.unwrap_or(1),
         eval_every: a.eval_every.max(1),
-        eval_trials: a.eval_trials,
+        eval_trials: a.eval_trials.unwrap_or(20),
         sync_every: a.sync_every.max(1),
         agent: agents::AgentConfig {
-            gripper_epsilon: a.grip_epsilon,
-            ..inprocess::agent_config_for(a.task, method, a.seed)?
+            gripper_epsilon: a.grip_epsilon.unwrap_or(0.1),
+            ..inprocess::agent_config_for(task, method, seed)?
         },
         out: out.clone(),
     };

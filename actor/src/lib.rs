@@ -1,0 +1,330 @@
+//! The actor role: the control loop. For every frame it picks the policy's action
+//! (pessimistic exploration for GAINS), takes the operator's when teleop intervenes, sends
+//! both to the watchdog, and turns what simhost reports it applied into transitions for the
+//! learner.
+//!
+//! Labelling: a transition is held back until the next frame shows which source was
+//! actually applied next (the watchdog may refuse an intervention), so the step before an
+//! intervention gets `PRE_INTERVENTION` (the -1 of RLIF / GAINS) exactly. An episode the
+//! watchdog terminates for a safety violation closes its last transition as terminal with
+//! `SAFETY_VIOLATION` (the agent adds the -1).
+//!
+//! The actor never blocks on the learner in real-time mode. In lockstep it may wait for
+//! the learner's weights while the learner is more than `actor.max_update_lag` updates behind
+//! `utd × transitions` (0 disables it), so a lockstep run's update-to-data ratio does not
+//! depend on machine speed.
+
+use std::collections::VecDeque;
+use std::time::Duration;
+
+use agents::{AgentConfig, Mode as PolicyMode, Policy, PolicyWeights, flags};
+use anyhow::{Context, Result};
+use iceoryx2::prelude::*;
+use shm_schema::config::{Mode, WeightSwap};
+use shm_schema::process::{HeartbeatSender, RoleCtx};
+use shm_schema::{
+    ActionMsg, Channel, EpisodeEnd, Frame, Intervention, MAX_ACT, Reason, Role, Source,
+    TransitionMsg, frame,
+};
+
+/// Parses the run's `[agent]` table.
+pub fn agent_config(ctx: &RoleCtx) -> Result<AgentConfig> {
+    let text = toml::Table::try_from(ctx.cfg.agent.clone())
+        .map(|t| t.to_string())
+        .context("agent table")?;
+    AgentConfig::from_toml_str(&text).context("the run's [agent] section")
+}
+
+/// Transport-free core: frames and interventions in, actions and transitions out.
+pub struct Actor {
+    cfg: AgentConfig,
+    policy: Policy,
+    dense: bool,
+    n_cont: usize,
+    has_discrete: bool,
+    /// Transition (s, a, r, s') waiting for the next applied source.
+    pending: Option<TransitionMsg>,
+    /// The state and frame id the last action was chosen in.
+    last: Option<Frame>,
+    last_discrete: f32,
+    last_action: ActionMsg,
+    seq: u64,
+    pub steps: u64,
+    pub episodes: u64,
+    pub successes: u64,
+    pub intervention_steps: u64,
+    pub weight_swaps: u64,
+    /// Weights waiting for an episode end (`WeightSwap::Episode`).
+    staged: Option<PolicyWeights>,
+}
+
+impl Actor {
+    pub fn new(cfg: AgentConfig, dense_reward: bool, seed: u64) -> Result<Self> {
+        // The learner starts from the same seed, so version 0 is identical on both sides.
+        let w = agents::Agent::new(&cfg)?.weights()?;
+        let policy = Policy::new(&cfg, w, seed)?;
+        Ok(Self {
+            n_cont: cfg.act_dim,
+            has_discrete: cfg.gripper_actions > 0,
+            cfg,
+            policy,
+            dense: dense_reward,
+            pending: None,
+            last: None,
+            last_discrete: 0.0,
+            last_action: ActionMsg::zeroed(),
+            seq: 0,
+            steps: 0,
+            episodes: 0,
+            successes: 0,
+            intervention_steps: 0,
+            weight_swaps: 0,
+            staged: None,
+        })
+    }
+
+    pub fn weights_version(&self) -> u64 {
+        self.policy.version()
+    }
+
+    pub fn transitions_made(&self) -> u64 {
+        self.seq
+    }
+
+    /// New weights: swapped in now, or staged until the episode ends.
+    pub fn offer_weights(&mut self, flat: &[f32], swap: WeightSwap) -> Result<()> {
+        let w = PolicyWeights::from_flat(&self.cfg, flat)?;
+        if w.version <= self.policy.version() && self.weight_swaps > 0 {
+            return Ok(());
+        }
+        match swap {
+            WeightSwap::Step => self.swap(w)?,
+            WeightSwap::Episode => self.staged = Some(w),
+        }
+        Ok(())
+    }
+
+    fn swap(&mut self, w: PolicyWeights) -> Result<()> {
+        let seed = self.cfg.seed ^ w.version.wrapping_mul(0x9E37_79B9);
+        self.policy = Policy::new(&self.cfg, w, seed)?;
+        self.weight_swaps += 1;
+        Ok(())
+    }
+
+    fn emit(&mut self, mut t: TransitionMsg, out: &mut VecDeque<TransitionMsg>) {
+        t.seq = self.seq;
+        self.seq += 1;
+        out.push_back(t);
+    }
+
+    /// Handles one new frame with the operator's state for it; returns the action message
+    /// and appends finished transitions to `out`. A repeated frame gets the same answer.
+    pub fn on_frame(
+        &mut self,
+        f: &Frame,
+        iv: Option<&Intervention>,
+        out: &mut VecDeque<TransitionMsg>,
+    ) -> Result<ActionMsg> {
+        if self.last.is_some_and(|l| l.id.same_step(&f.id)) {
+            return Ok(self.last_action);
+        }
+        let od = f.obs_dim as usize;
+        if f.has(frame::FIRST) {
+            // The previous episode ended at the watchdog's word: close its last transition.
+            if let Some(mut p) = self.pending.take() {
+                if EpisodeEnd::from_u32(f.prev_end) == EpisodeEnd::Terminated
+                    && Reason::from_u32(f.prev_reason).is_violation()
+                {
+                    p.done = 1;
+                    p.flags |= flags::SAFETY_VIOLATION;
+                }
+                self.emit(p, out);
+            }
+            self.episodes += 1;
+            self.last_discrete = 0.0;
+            if let Some(w) = self.staged.take() {
+                self.swap(w)?;
+            }
+        } else if let Some(prev) = self.last {
+            let applied = Source::from_u32(f.applied_source);
+            // The held-back transition learns what came next.
+            if let Some(mut p) = self.pending.take() {
+                if applied == Source::Intervention
+                    && p.flags & flags::INTERVENTION == 0
+                    && p.done == 0
+                {
+                    p.flags |= flags::PRE_INTERVENTION;
+                }
+                self.emit(p, out);
+            }
+            let mut t = TransitionMsg::zeroed();
+            t.id = prev.id;
+            t.obs_dim = f.obs_dim;
+            t.act_dim = self.n_cont as u32;
+            t.obs[..od].copy_from_slice(prev.obs());
+            t.next_obs[..od].copy_from_slice(f.obs());
+            t.action[..self.n_cont].copy_from_slice(&f.applied[..self.n_cont]);
+            let discrete = if self.has_discrete {
+                f.applied[self.n_cont]
+            } else {
+                0.0
+            };
+            t.gripper = discrete as u32;
+            t.reward = f.reward;
+            let mut fl = 0;
+            if applied == Source::Intervention {
+                fl |= flags::INTERVENTION;
+                self.intervention_steps += 1;
+            }
+            if f.has(frame::SUCCESS) {
+                fl |= flags::SUCCESS;
+                self.successes += 1;
+            }
+            if discrete != self.last_discrete {
+                fl |= flags::GRIPPER_CHANGED;
+            }
+            self.last_discrete = discrete;
+            t.flags = fl;
+            // Dense rewards bootstrap through success (see the in-process trainer).
+            t.done = u32::from(f.has(frame::SUCCESS) && !self.dense);
+            self.steps += 1;
+            if f.has(frame::DONE) {
+                // Nothing follows in this episode.
+                self.emit(t, out);
+            } else {
+                self.pending = Some(t);
+            }
+        }
+
+        let mut m = ActionMsg::zeroed();
+        m.id = f.id;
+        m.frame_publish_ns = f.publish_ns;
+        m.weights_version = self.policy.version();
+        m.dim = f.act_dim;
+        if f.has(frame::DONE) {
+            m.source = Source::None as u32;
+        } else {
+            let d = self.policy.act(f.obs(), PolicyMode::Explore)?;
+            write_env_action(&d, &mut m.policy, self.n_cont);
+            match iv.filter(|i| i.active != 0 && i.id.same_step(&f.id)) {
+                Some(i) => {
+                    m.intervention = i.action;
+                    m.source = Source::Intervention as u32;
+                }
+                None => m.source = Source::Policy as u32,
+            }
+        }
+        self.last = Some(*f);
+        self.last_action = m;
+        Ok(m)
+    }
+}
+
+/// The env's action layout: continuous in [-1, 1], then the discrete component.
+pub fn write_env_action(d: &agents::Decision, out: &mut [f32; MAX_ACT], n_cont: usize) {
+    for (o, a) in out[..n_cont].iter_mut().zip(&d.action) {
+        // tanh output is in (-1, 1); guard the boundary against rounding.
+        *o = a.clamp(-1.0, 1.0);
+    }
+    if let Some(g) = d.gripper {
+        out[n_cont] = g as f32;
+    }
+}
+
+/// The actor role's loop (process or thread).
+pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
+    let cfg = agent_config(ctx)?;
+    let rc = &ctx.cfg.run;
+    let mut actor = Actor::new(cfg, rc.reward == "dense", rc.seed ^ 0xac70)?;
+    let bus = ctx.bus::<S>()?;
+    let frames = bus.subscriber::<Frame>(Channel::Frame)?;
+    let ivs = bus.subscriber::<Intervention>(Channel::Intervention)?;
+    let weights = bus.weights_subscriber()?;
+    let actions = bus.publisher::<ActionMsg>(Channel::Action)?;
+    let transitions = bus.publisher::<TransitionMsg>(Channel::Transition)?;
+    let wake = bus.listener(Role::Actor)?;
+    let watchdog = bus.notifier(Role::Watchdog)?;
+    let learner = bus.notifier(Role::Learner)?;
+    let mut hb = HeartbeatSender::new(&bus, Role::Actor, rc.run_id)?;
+    let lockstep = rc.mode == Mode::Lockstep;
+    let swap = ctx.cfg.actor.weight_swap;
+    let (utd, warmup, lag) = (
+        u64::from(ctx.cfg.learner.utd),
+        ctx.cfg.learner.warmup,
+        ctx.cfg.actor.max_update_lag,
+    );
+    // Transitions no learner took yet (none connected, e.g. while it restarts).
+    let mut outbox: VecDeque<TransitionMsg> = VecDeque::with_capacity(8192);
+    let (mut sent, mut waits) = (0u64, 0u64);
+    let mut frame: Option<Frame> = None;
+    let mut answered: Option<shm_schema::StepId> = None;
+    let mut iv: Option<Intervention> = None;
+    let mut learner_updates = 0u64;
+    while !ctx.stopping() {
+        while let Some(f) = frames.receive()? {
+            frame = Some(*f);
+        }
+        while let Some(i) = ivs.receive()? {
+            iv = Some(*i);
+        }
+        while let Some(w) = weights.receive()? {
+            learner_updates = w.user_header().version;
+            actor.offer_weights(w.payload(), swap)?;
+        }
+        // Deliver what is queued; keep it when no learner is connected.
+        while let Some(t) = outbox.front() {
+            let t0 = std::time::Instant::now();
+            let n = transitions
+                .send_copy(*t)
+                .map_err(|e| anyhow::anyhow!("sending a transition: {e:?}"))?;
+            if t0.elapsed() > Duration::from_millis(1) {
+                waits += 1; // backpressure: the learner's queue was full
+            }
+            if n == 0 {
+                break;
+            }
+            outbox.pop_front();
+            sent += 1;
+        }
+        if !outbox.is_empty() || sent > 0 {
+            let _ = learner.notify();
+        }
+        let mut acted = false;
+        if let Some(f) = frame {
+            let repeat = answered.is_some_and(|a| a.same_step(&f.id));
+            // Lockstep: the operator's state for this very frame must be in.
+            let iv_ready = iv.is_some_and(|i| i.id.same_step(&f.id));
+            let behind = lockstep
+                && lag > 0
+                && actor.transitions_made() > warmup
+                && utd * (actor.transitions_made() - warmup) > learner_updates + lag;
+            if (repeat || !lockstep || iv_ready) && !behind {
+                let m = actor.on_frame(&f, iv.as_ref(), &mut outbox)?;
+                actions
+                    .send_copy(m)
+                    .map_err(|e| anyhow::anyhow!("sending an action: {e:?}"))?;
+                let _ = watchdog.notify();
+                answered = Some(f.id);
+                frame = None;
+                acted = true;
+            }
+        }
+        let c = hb.counters();
+        c[0] = actor.steps;
+        c[1] = sent;
+        c[2] = waits;
+        c[3] = actor.weights_version();
+        c[4] = actor.weight_swaps;
+        c[5] = actor.intervention_steps;
+        c[6] = actor.episodes;
+        c[7] = actor.successes;
+        hb.tick()?;
+        if !acted && outbox.is_empty() {
+            shm_schema::wait(&wake, Duration::from_millis(50))?;
+        } else if !acted {
+            // Undelivered transitions: retry soon, without spinning.
+            shm_schema::wait(&wake, Duration::from_millis(5))?;
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,182 @@
+//! The learner role: receives transitions into the memory-mapped online / intervention
+//! buffers (`agents::Learner`), updates with the configured update-to-data ratio, publishes
+//! weights (latest value, so a restarted actor gets the newest at once), writes checkpoints
+//! and `metrics.csv`. Restarted, it maps its buffers back and resumes from the newest
+//! checkpoint.
+
+use std::io::Write;
+use std::time::{Duration, Instant};
+
+use agents::{Learner, Transition};
+use anyhow::{Context, Result};
+use iceoryx2::prelude::*;
+use shm_schema::process::{HeartbeatSender, RoleCtx};
+use shm_schema::{Channel, Role, TransitionMsg, now_ns};
+
+/// Updates done between two drains of the transition queue.
+const UPDATES_PER_DRAIN: u64 = 4;
+
+pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
+    let cfg = actor::agent_config(ctx)?;
+    let lc = &ctx.cfg.learner;
+    let mut learner = Learner::open(&ctx.run_dir, &cfg).context("opening the learner")?;
+    let resumed = learner.agent.counters();
+    tracing::info!(
+        updates = resumed.updates,
+        env_steps = resumed.env_steps,
+        online = learner.buffers.online.len(),
+        "learner ready"
+    );
+    let bus = ctx.bus::<S>()?;
+    let inbox = bus.subscriber::<TransitionMsg>(Channel::Transition)?;
+    let weights = bus.weights_publisher()?;
+    let wake = bus.listener(Role::Learner)?;
+    let actor_wake = bus.notifier(Role::Actor)?;
+    let mut hb = HeartbeatSender::new(&bus, Role::Learner, ctx.cfg.run.run_id)?;
+    let metrics_path = ctx.run_dir.join("metrics.csv");
+    let new_file = !metrics_path.exists();
+    let mut metrics = std::io::BufWriter::new(
+        std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&metrics_path)
+            .with_context(|| format!("opening {}", metrics_path.display()))?,
+    );
+    if new_file {
+        writeln!(
+            metrics,
+            "updates,env_steps,critic_loss,gripper_loss,actor_loss,alpha,updates_per_s,wall_ns"
+        )?;
+    }
+
+    let publish = |learner: &Learner| -> Result<()> {
+        let flat = learner.agent.weights()?.to_flat();
+        let mut s = weights
+            .loan_slice_uninit(flat.len())
+            .map_err(|e| anyhow::anyhow!("loaning the weights blob: {e:?}"))?;
+        let c = learner.agent.counters();
+        *s.user_header_mut() = shm_schema::WeightsHeader {
+            run: ctx.cfg.run.run_id,
+            version: c.updates,
+            env_steps: c.env_steps,
+            publish_ns: now_ns(),
+            len: flat.len() as u64,
+        };
+        s.write_from_slice(&flat)
+            .send()
+            .map_err(|e| anyhow::anyhow!("publishing weights: {e:?}"))?;
+        let _ = actor_wake.notify();
+        Ok(())
+    };
+    publish(&learner)?;
+
+    let mut received = 0u64;
+    let mut gaps = 0u64;
+    let mut next_seq: Option<u64> = None;
+    let mut checkpoints = 0u64;
+    let mut last_publish = learner.agent.counters().updates;
+    let mut last_ckpt = last_publish;
+    let (mut rate_t, mut rate_u, mut rate) = (Instant::now(), last_publish, 0.0f64);
+    while !ctx.stopping() {
+        while let Some(t) = inbox.receive()? {
+            // A restarted actor counts from 0 again; anything else out of order is a gap.
+            if let Some(n) = next_seq
+                && t.seq > n
+            {
+                gaps += t.seq - n;
+            }
+            next_seq = Some(t.seq + 1);
+            let od = t.obs_dim as usize;
+            let ad = t.act_dim as usize;
+            learner.observe(&Transition {
+                obs: &t.obs[..od],
+                action: &t.action[..ad],
+                gripper: t.gripper,
+                reward: t.reward,
+                done: t.done != 0,
+                next_obs: &t.next_obs[..od],
+                flags: t.flags,
+            })?;
+            received += 1;
+        }
+        let c = learner.agent.counters();
+        let stored = c.env_steps.max(learner.buffers.online.len() as u64);
+        let target = if stored >= lc.warmup.max(1) {
+            u64::from(lc.utd) * (stored - lc.warmup) + 1
+        } else {
+            0
+        };
+        let mut did = 0;
+        while learner.agent.counters().updates < target && did < UPDATES_PER_DRAIN {
+            let Some(st) = learner.train_step()? else {
+                break;
+            };
+            did += 1;
+            let u = learner.agent.counters().updates;
+            if u % 50 == 0 {
+                writeln!(
+                    metrics,
+                    "{u},{},{:.5},{:.5},{:.5},{:.5},{rate:.1},{}",
+                    learner.agent.counters().env_steps,
+                    st.critic_loss,
+                    st.gripper_loss,
+                    st.actor_loss,
+                    st.alpha,
+                    now_ns()
+                )?;
+            }
+        }
+        let u = learner.agent.counters().updates;
+        if u >= last_publish + lc.publish_every.max(1) {
+            publish(&learner)?;
+            last_publish = u;
+        }
+        if u >= last_ckpt + lc.checkpoint_every.max(1) {
+            learner.checkpoint()?;
+            metrics.flush()?;
+            checkpoints += 1;
+            last_ckpt = u;
+        }
+        if rate_t.elapsed() >= Duration::from_secs(1) {
+            rate = (u - rate_u) as f64 / rate_t.elapsed().as_secs_f64();
+            (rate_t, rate_u) = (Instant::now(), u);
+        }
+        let cs = hb.counters();
+        cs[0] = received;
+        cs[1] = u;
+        cs[2] = (rate * 100.0) as u64;
+        cs[3] = last_publish;
+        cs[4] = checkpoints;
+        cs[5] = gaps;
+        cs[6] = learner.buffers.online.len() as u64;
+        cs[7] = learner.buffers.intervention.len() as u64;
+        hb.tick()?;
+        if did == 0 {
+            shm_schema::wait(&wake, Duration::from_millis(50))?;
+        }
+    }
+    // Stopping: take what is still queued, then make the newest state durable.
+    while let Some(t) = inbox.receive()? {
+        let od = t.obs_dim as usize;
+        learner.observe(&Transition {
+            obs: &t.obs[..od],
+            action: &t.action[..t.act_dim as usize],
+            gripper: t.gripper,
+            reward: t.reward,
+            done: t.done != 0,
+            next_obs: &t.next_obs[..od],
+            flags: t.flags,
+        })?;
+        received += 1;
+    }
+    learner.checkpoint()?;
+    publish(&learner)?;
+    metrics.flush()?;
+    tracing::info!(
+        updates = learner.agent.counters().updates,
+        received,
+        gaps,
+        "learner stopped"
+    );
+    Ok(())
+}

@@ -1,0 +1,381 @@
+//! The supervisor: launches the five processes of a run from one config, reaps them at once,
+//! restarts a crashed one with backoff (at most `max_restarts` per window, then stops the
+//! run cleanly), cleans the shared memory of dead runs at start, stops with the ladder
+//! SIGINT → SIGTERM → SIGKILL, and prints live progress from the heartbeats. It never sits
+//! on the control path.
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use iceoryx2::prelude::*;
+use serde::Serialize;
+use shm_schema::config::RunConfig;
+use shm_schema::{Bus, Channel, Heartbeat, Role};
+
+/// Start order: consumers first, so the first frame finds everyone listening.
+pub const START_ORDER: [Role; 5] = [
+    Role::Learner,
+    Role::Watchdog,
+    Role::Teleop,
+    Role::Actor,
+    Role::Simhost,
+];
+
+/// Where the role binaries live: beside the running `gains` (cargo puts them together).
+pub fn bin_dir() -> Result<PathBuf> {
+    let exe = std::env::current_exe().context("locating the gains binary")?;
+    Ok(exe
+        .parent()
+        .context("gains has no parent folder")?
+        .to_path_buf())
+}
+
+pub fn role_binary(dir: &Path, role: Role) -> Result<PathBuf> {
+    let p = dir.join(format!("gains-{}", role.name()));
+    if !p.exists() {
+        bail!(
+            "{} is missing: build every process with `cargo build --release --workspace --bins` \
+             (scripts/gains does)",
+            p.display()
+        );
+    }
+    Ok(p)
+}
+
+struct Proc {
+    role: Role,
+    child: Option<Child>,
+    restarts: VecDeque<Instant>,
+    next_start: Option<Instant>,
+    starts: u32,
+}
+
+/// The latest heartbeat per role.
+#[derive(Clone, Copy, Default)]
+pub struct Beats(pub [Option<Heartbeat>; 5]);
+
+impl Beats {
+    pub fn get(&self, r: Role) -> Option<&Heartbeat> {
+        self.0[r as usize].as_ref()
+    }
+    pub fn counter(&self, r: Role, i: usize) -> u64 {
+        self.get(r).map_or(0, |h| h.counters[i])
+    }
+}
+
+#[derive(Clone, Debug, Serialize, Default)]
+pub struct RunSummary {
+    pub env_steps: u64,
+    pub episodes: u64,
+    pub successes: u64,
+    pub intervention_ratio: f64,
+    pub updates: u64,
+    pub transitions_sent: u64,
+    pub transitions_received: u64,
+    pub violations: u64,
+    pub vetoes: u64,
+    pub segments_refused: u64,
+    pub restarts: Vec<(String, u32)>,
+    pub wall_s: f64,
+    pub stopped_because: String,
+}
+
+/// Options of one supervised run.
+pub struct Supervise {
+    pub run_dir: PathBuf,
+    pub cfg: RunConfig,
+    pub bin_dir: PathBuf,
+    /// Print progress lines.
+    pub verbose: bool,
+    /// Set by Ctrl-C (or a test) to stop the run.
+    pub stop: Arc<AtomicBool>,
+    /// Called on every supervision tick (tests kill processes from here).
+    pub on_tick: Option<Box<dyn FnMut(&Beats, &mut dyn FnMut(Role) -> Option<u32>)>>,
+}
+
+fn spawn(bin_dir: &Path, run_dir: &Path, role: Role) -> Result<Child> {
+    let bin = role_binary(bin_dir, role)?;
+    let logs = run_dir.join("logs");
+    std::fs::create_dir_all(&logs)?;
+    let out = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(logs.join(format!("{}.stderr", role.name())))?;
+    Command::new(&bin)
+        .arg("--run")
+        .arg(run_dir)
+        .stdin(Stdio::null())
+        .stdout(out.try_clone()?)
+        .stderr(out)
+        .spawn()
+        .with_context(|| format!("starting {}", bin.display()))
+}
+
+fn signal(child: &Child, sig: i32) {
+    // SAFETY: kill(2) on our own child's pid.
+    unsafe {
+        libc::kill(child.id() as i32, sig);
+    }
+}
+
+/// Stops children in order with SIGINT, then SIGTERM, then SIGKILL, reaping each.
+fn stop_ladder(procs: &mut [Proc]) {
+    for (sig, wait) in [
+        (libc::SIGINT, Duration::from_secs(10)),
+        (libc::SIGTERM, Duration::from_secs(3)),
+        (libc::SIGKILL, Duration::from_secs(3)),
+    ] {
+        for p in procs.iter() {
+            if let Some(c) = &p.child {
+                signal(c, sig);
+            }
+        }
+        let t0 = Instant::now();
+        while t0.elapsed() < wait {
+            let mut alive = false;
+            for p in procs.iter_mut() {
+                if let Some(c) = &mut p.child {
+                    match c.try_wait() {
+                        Ok(Some(_)) | Err(_) => p.child = None,
+                        Ok(None) => alive = true,
+                    }
+                }
+            }
+            if !alive {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+/// Runs a whole training run to `cfg.run.steps` environment steps (or until stopped).
+pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
+    let cleaned = shm_schema::clean_stale()?;
+    if cleaned > 0 && s.verbose {
+        println!("cleaned the shared memory of {cleaned} dead node(s) from an earlier run");
+    }
+    std::fs::create_dir_all(s.run_dir.join("logs"))?;
+    std::fs::write(s.run_dir.join("config.toml"), s.cfg.to_toml())?;
+    for r in START_ORDER {
+        role_binary(&s.bin_dir, r)?;
+    }
+    let bus = Bus::<ipc::Service>::new(&s.cfg.run.prefix, "supervisor")?;
+    let beats_sub = bus.subscriber::<Heartbeat>(Channel::Heartbeat)?;
+    let sc = s.cfg.supervisor.clone();
+    let window = Duration::from_secs(sc.restart_window_s);
+    let mut procs: Vec<Proc> = START_ORDER
+        .iter()
+        .map(|&role| Proc {
+            role,
+            child: None,
+            restarts: VecDeque::new(),
+            next_start: Some(Instant::now()),
+            starts: 0,
+        })
+        .collect();
+    let t0 = Instant::now();
+    let mut beats = Beats::default();
+    let mut last_print = Instant::now();
+    let stopped_because;
+    let mut failed: Option<String> = None;
+    loop {
+        // Start (or restart) what is due.
+        for p in procs.iter_mut() {
+            if p.child.is_none()
+                && let Some(at) = p.next_start
+                && Instant::now() >= at
+            {
+                p.child = Some(spawn(&s.bin_dir, &s.run_dir, p.role)?);
+                p.starts += 1;
+                p.next_start = None;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+        while let Some(h) = beats_sub.receive()? {
+            if let Some(r) = Role::from_u32(h.role)
+                && h.run == s.cfg.run.run_id
+            {
+                beats.0[r as usize] = Some(*h);
+            }
+        }
+        // Reap at once: a zombie keeps its node lock and looks alive to iceoryx2.
+        for p in procs.iter_mut() {
+            let Some(c) = &mut p.child else { continue };
+            if let Some(status) = c.try_wait()? {
+                p.child = None;
+                let now = Instant::now();
+                while p.restarts.front().is_some_and(|t| now - *t > window) {
+                    p.restarts.pop_front();
+                }
+                tracing_line(
+                    &s.run_dir,
+                    &format!(
+                        "{} exited ({status}); restarts in window {}",
+                        p.role.name(),
+                        p.restarts.len()
+                    ),
+                );
+                if s.verbose {
+                    eprintln!("gains: {} exited ({status})", p.role.name());
+                }
+                if p.restarts.len() as u32 >= sc.max_restarts {
+                    failed = Some(format!(
+                        "{} crashed {} times within {} s",
+                        p.role.name(),
+                        p.restarts.len() + 1,
+                        sc.restart_window_s
+                    ));
+                } else {
+                    let backoff = sc.backoff_ms << p.restarts.len().min(10);
+                    p.restarts.push_back(now);
+                    p.next_start = Some(now + Duration::from_millis(backoff));
+                    // The dead node's resources go now, before its successor opens them.
+                    let _ = shm_schema::clean_stale();
+                }
+            }
+        }
+        if let Some(f) = &failed {
+            stopped_because = format!("failed: {f}");
+            break;
+        }
+        if let Some(cb) = s.on_tick.as_mut() {
+            let mut pid_of = |r: Role| {
+                procs
+                    .iter()
+                    .find(|p| p.role == r)
+                    .and_then(|p| p.child.as_ref().map(|c| c.id()))
+            };
+            cb(&beats, &mut pid_of);
+        }
+        let steps = beats.counter(Role::Actor, 0);
+        if s.verbose && last_print.elapsed() >= Duration::from_secs(2) {
+            last_print = Instant::now();
+            print_progress(&beats, t0.elapsed().as_secs_f64());
+        }
+        if steps >= s.cfg.run.steps {
+            stopped_because = "steps reached".into();
+            break;
+        }
+        if s.stop.load(Ordering::Relaxed) {
+            stopped_because = "stopped".into();
+            break;
+        }
+    }
+    // Plant and actor first, so the learner gets the last transitions before it stops.
+    let (mut front, mut back): (Vec<Proc>, Vec<Proc>) =
+        procs.into_iter().partition(|p| p.role != Role::Learner);
+    stop_ladder(&mut front);
+    stop_ladder(&mut back);
+    // Final counters from the last heartbeats.
+    while let Some(h) = beats_sub.receive()? {
+        if let Some(r) = Role::from_u32(h.role)
+            && h.run == s.cfg.run.run_id
+        {
+            beats.0[r as usize] = Some(*h);
+        }
+    }
+    let restarts = front
+        .iter()
+        .chain(back.iter())
+        .map(|p| (p.role.name().to_string(), p.starts.saturating_sub(1)))
+        .collect();
+    let steps = beats.counter(Role::Actor, 0);
+    let summary = RunSummary {
+        env_steps: steps,
+        episodes: beats.counter(Role::Actor, 6),
+        successes: beats.counter(Role::Actor, 7),
+        intervention_ratio: beats.counter(Role::Actor, 5) as f64 / steps.max(1) as f64,
+        updates: beats.counter(Role::Learner, 1),
+        transitions_sent: beats.counter(Role::Actor, 1),
+        transitions_received: beats.counter(Role::Learner, 0),
+        violations: beats.counter(Role::Watchdog, 2),
+        vetoes: beats.counter(Role::Watchdog, 1),
+        segments_refused: beats.counter(Role::Watchdog, 3),
+        restarts,
+        wall_s: t0.elapsed().as_secs_f64(),
+        stopped_because,
+    };
+    std::fs::write(
+        s.run_dir.join("summary.json"),
+        serde_json::to_string_pretty(&summary)?,
+    )?;
+    if let Some(f) = failed {
+        bail!("run stopped: {f} (see {}/logs)", s.run_dir.display());
+    }
+    Ok(summary)
+}
+
+fn tracing_line(run_dir: &Path, msg: &str) {
+    use std::io::Write;
+    if let Ok(mut f) = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(run_dir.join("logs").join("supervisor.log"))
+    {
+        let _ = writeln!(f, "{} {msg}", shm_schema::now_ns());
+    }
+}
+
+pub fn print_progress(b: &Beats, wall_s: f64) {
+    let steps = b.counter(Role::Actor, 0);
+    let eps = b.counter(Role::Actor, 6);
+    println!(
+        "{:>7.1} s  steps {:>6}  episodes {:>4}  success {:>5.1} %  intervention {:>5.1} %  \
+         updates {:>6} ({:>5.1}/s)  weights v{}  violations {}",
+        wall_s,
+        steps,
+        eps,
+        100.0 * b.counter(Role::Actor, 7) as f64 / eps.max(1) as f64,
+        100.0 * b.counter(Role::Actor, 5) as f64 / steps.max(1) as f64,
+        b.counter(Role::Learner, 1),
+        b.counter(Role::Learner, 2) as f64 / 100.0,
+        b.counter(Role::Actor, 3),
+        b.counter(Role::Watchdog, 2),
+    );
+}
+
+/// `gains status`: the live processes of a run, their counters, rates and weight versions.
+pub fn status(run_dir: &Path, listen: Duration) -> Result<String> {
+    let cfg = RunConfig::load(&run_dir.join("config.toml"))?;
+    let bus = Bus::<ipc::Service>::new(&cfg.run.prefix, &format!("status-{}", std::process::id()))?;
+    let sub = bus.subscriber::<Heartbeat>(Channel::Heartbeat)?;
+    let mut first: [Option<Heartbeat>; 5] = [None; 5];
+    let mut last: [Option<Heartbeat>; 5] = [None; 5];
+    let t0 = Instant::now();
+    while t0.elapsed() < listen {
+        while let Some(h) = sub.receive()? {
+            if let Some(r) = Role::from_u32(h.role) {
+                first[r as usize].get_or_insert(*h);
+                last[r as usize] = Some(*h);
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let mut out = format!("run {} (prefix {})\n", run_dir.display(), cfg.run.prefix);
+    for r in Role::ALL {
+        let Some(h) = last[r as usize] else {
+            out += &format!("  {:<9} no heartbeat\n", r.name());
+            continue;
+        };
+        let f = first[r as usize].unwrap_or(h);
+        let dt = (h.t_ns.saturating_sub(f.t_ns)) as f64 * 1e-9;
+        out += &format!("  {:<9} pid {:<7} beat #{:<6}", r.name(), h.pid, h.seq);
+        for (i, name) in shm_schema::counter_names(r).iter().enumerate() {
+            if name.is_empty() {
+                continue;
+            }
+            out += &format!(" {name}={}", h.counters[i]);
+            if dt > 0.2 && matches!(*name, "steps" | "updates" | "transitions_received") {
+                out += &format!(" ({:.1}/s)", (h.counters[i] - f.counters[i]) as f64 / dt);
+            }
+        }
+        out += "\n";
+    }
+    Ok(out)
+}
