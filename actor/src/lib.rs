@@ -21,7 +21,7 @@ use agents::{AgentConfig, Mode as PolicyMode, Policy, PolicyWeights, flags};
 use anyhow::{Context, Result};
 use iceoryx2::prelude::*;
 use shm_schema::config::{Mode, WeightSwap};
-use shm_schema::process::{HeartbeatSender, RoleCtx};
+use shm_schema::process::{HeartbeatSender, LatencyLog, RoleCtx};
 use shm_schema::{
     ActionMsg, Channel, EpisodeEnd, Frame, Intervention, MAX_ACT, Reason, Role, Source,
     TransitionMsg, frame,
@@ -260,6 +260,19 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     let mut answered: Option<shm_schema::StepId> = None;
     let mut iv: Option<Intervention> = None;
     let mut learner_updates = 0u64;
+    // Weight versions: the learner's publish -> the swap here (`record_latency`).
+    let mut latency = LatencyLog::new(&ctx.cfg, 1 << 16);
+    let mut offered_ns = 0u64;
+    // A version published before we subscribed came from the history (late join): no sample.
+    let subscribed_ns = shm_schema::now_ns();
+    let mut record_swap = |actor: &Actor, swaps: u64, offered_ns: u64| {
+        if let Some(l) = latency.as_mut()
+            && actor.weight_swaps > swaps
+            && offered_ns > subscribed_ns
+        {
+            l.record(shm_schema::now_ns().saturating_sub(offered_ns));
+        }
+    };
     while !ctx.stopping() {
         while let Some(f) = frames.receive()? {
             frame = Some(*f);
@@ -269,7 +282,10 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
         }
         while let Some(w) = weights.receive()? {
             learner_updates = w.user_header().version;
+            offered_ns = w.user_header().publish_ns;
+            let swaps = actor.weight_swaps;
             actor.offer_weights(w.payload(), swap)?;
+            record_swap(&actor, swaps, offered_ns);
         }
         // Deliver what is queued; keep it when no learner is connected.
         while let Some(t) = outbox.front() {
@@ -299,7 +315,10 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
                 && actor.transitions_made() > warmup
                 && utd * (actor.transitions_made() - warmup) > learner_updates + lag;
             if (repeat || !lockstep || iv_ready) && !behind {
+                let swaps = actor.weight_swaps;
                 let m = actor.on_frame(&f, iv.as_ref(), &mut outbox)?;
+                // `WeightSwap::Episode` swaps the staged (newest offered) version here.
+                record_swap(&actor, swaps, offered_ns);
                 actions
                     .send_copy(m)
                     .map_err(|e| anyhow::anyhow!("sending an action: {e:?}"))?;
@@ -309,15 +328,7 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
                 acted = true;
             }
         }
-        let c = hb.counters();
-        c[0] = actor.steps;
-        c[1] = sent;
-        c[2] = waits;
-        c[3] = actor.weights_version();
-        c[4] = actor.weight_swaps;
-        c[5] = actor.intervention_steps;
-        c[6] = actor.episodes;
-        c[7] = actor.successes;
+        fill_counters(hb.counters(), &actor, sent, waits);
         hb.tick()?;
         if !acted && outbox.is_empty() {
             shm_schema::wait(&wake, Duration::from_millis(50))?;
@@ -326,5 +337,24 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
             shm_schema::wait(&wake, Duration::from_millis(5))?;
         }
     }
+    // The supervisor's summary reads the final counters.
+    fill_counters(hb.counters(), &actor, sent, waits);
+    hb.send_now(shm_schema::now_ns())?;
+    if let Some(l) = &latency {
+        let path = ctx.run_dir.join("latency_weights.bin");
+        l.write(&path)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
     Ok(())
+}
+
+fn fill_counters(c: &mut [u64; 8], actor: &Actor, sent: u64, waits: u64) {
+    c[0] = actor.steps;
+    c[1] = sent;
+    c[2] = waits;
+    c[3] = actor.weights_version();
+    c[4] = actor.weight_swaps;
+    c[5] = actor.intervention_steps;
+    c[6] = actor.episodes;
+    c[7] = actor.successes;
 }

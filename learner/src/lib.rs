@@ -172,6 +172,12 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     learner.checkpoint()?;
     publish(&learner)?;
     metrics.flush()?;
+    let cs = hb.counters();
+    cs[0] = received;
+    cs[1] = learner.agent.counters().updates;
+    cs[6] = learner.buffers.online.len() as u64;
+    cs[7] = learner.buffers.intervention.len() as u64;
+    hb.send_now(now_ns())?;
     tracing::info!(
         updates = learner.agent.counters().updates,
         received,

@@ -43,6 +43,11 @@ pub struct RunSection {
     pub reward: String,
     /// Disturbances in training episodes.
     pub disturb: bool,
+    /// Benchmarks: simhost records each control step's round trip (frame published →
+    /// vetted command received) into `<run>/latency_loop.bin`, the actor each weight
+    /// version's publish → swap latency into `<run>/latency_weights.bin` (little-endian u64
+    /// nanoseconds, preallocated, written at stop).
+    pub record_latency: bool,
 }
 
 impl Default for RunSection {
@@ -57,6 +62,7 @@ impl Default for RunSection {
             mode: Mode::Lockstep,
             reward: "sparse".into(),
             disturb: false,
+            record_latency: false,
         }
     }
 }
@@ -128,7 +134,8 @@ impl Default for TeleopSection {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct WatchdogSection {
-    /// Real-time: how long after a frame the command may come (ms; 0 = one control period).
+    /// Real-time: how long after a frame the command may come (ms; 0 = half a control
+    /// period, so the watchdog's hold reaches the plant before its next tick).
     pub deadline_ms: u64,
     /// Real-time: consecutive missed deadlines that latch an e-stop.
     pub estop_after_misses: u32,
@@ -226,5 +233,14 @@ mod tests {
         assert!(err.contains("utdd"), "{err}");
         let err = RunConfig::parse("[run]\nmode = \"fast\"\n").unwrap_err();
         assert!(err.contains("fast") || err.contains("variant"), "{err}");
+        // Files written before a key existed keep working.
+        let c = RunConfig::parse("[run]\nsteps = 7\n").unwrap();
+        assert!(!c.run.record_latency);
+        assert!(
+            RunConfig::parse("[run]\nrecord_latency = true\n")
+                .unwrap()
+                .run
+                .record_latency
+        );
     }
 }

@@ -55,16 +55,47 @@ struct Proc {
     starts: u32,
 }
 
-/// The latest heartbeat per role.
+/// The latest heartbeat per role, and counters carried over from earlier lifetimes of a
+/// restarted process (its counters start from 0 again).
 #[derive(Clone, Copy, Default)]
-pub struct Beats(pub [Option<Heartbeat>; 5]);
+pub struct Beats {
+    pub last: [Option<Heartbeat>; 5],
+    carried: [[u64; 8]; 5],
+}
+
+/// Counters that are levels, not running totals (not summed over restarts).
+fn is_level(r: Role, i: usize) -> bool {
+    matches!(
+        (r, i),
+        (Role::Actor, 3) | (Role::Learner, 1..=4) | (Role::Learner, 6..=7) | (Role::Teleop, 2)
+    )
+}
 
 impl Beats {
     pub fn get(&self, r: Role) -> Option<&Heartbeat> {
-        self.0[r as usize].as_ref()
+        self.last[r as usize].as_ref()
     }
+
+    /// The role's counter summed over its lifetimes in this run.
     pub fn counter(&self, r: Role, i: usize) -> u64 {
-        self.get(r).map_or(0, |h| h.counters[i])
+        self.get(r).map_or(0, |h| h.counters[i]) + self.carried[r as usize][i]
+    }
+
+    pub fn update(&mut self, h: &Heartbeat) {
+        let Some(r) = Role::from_u32(h.role) else {
+            return;
+        };
+        let k = r as usize;
+        if let Some(old) = self.last[k]
+            && old.pid != h.pid
+        {
+            for i in 0..8 {
+                if !is_level(r, i) {
+                    self.carried[k][i] += old.counters[i];
+                }
+            }
+        }
+        self.last[k] = Some(*h);
     }
 }
 
@@ -77,6 +108,8 @@ pub struct RunSummary {
     pub updates: u64,
     pub transitions_sent: u64,
     pub transitions_received: u64,
+    /// Transitions in the learner's online buffer (survives learner restarts).
+    pub transitions_stored: u64,
     pub violations: u64,
     pub vetoes: u64,
     pub segments_refused: u64,
@@ -106,13 +139,22 @@ fn spawn(bin_dir: &Path, run_dir: &Path, role: Role) -> Result<Child> {
         .create(true)
         .append(true)
         .open(logs.join(format!("{}.stderr", role.name())))?;
-    Command::new(&bin)
-        .arg("--run")
+    let mut cmd = Command::new(&bin);
+    cmd.arg("--run")
         .arg(run_dir)
         .stdin(Stdio::null())
         .stdout(out.try_clone()?)
-        .stderr(out)
-        .spawn()
+        .stderr(out);
+    // A supervisor killed outright takes its children with it (no orphans holding the run).
+    // SAFETY: prctl is async-signal-safe and touches only the forked child.
+    unsafe {
+        use std::os::unix::process::CommandExt;
+        cmd.pre_exec(|| {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+            Ok(())
+        });
+    }
+    cmd.spawn()
         .with_context(|| format!("starting {}", bin.display()))
 }
 
@@ -198,10 +240,8 @@ pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
         }
         std::thread::sleep(Duration::from_millis(20));
         while let Some(h) = beats_sub.receive()? {
-            if let Some(r) = Role::from_u32(h.role)
-                && h.run == s.cfg.run.run_id
-            {
-                beats.0[r as usize] = Some(*h);
+            if h.run == s.cfg.run.run_id {
+                beats.update(&h);
             }
         }
         // Reap at once: a zombie keeps its node lock and looks alive to iceoryx2.
@@ -274,10 +314,8 @@ pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
     stop_ladder(&mut back);
     // Final counters from the last heartbeats.
     while let Some(h) = beats_sub.receive()? {
-        if let Some(r) = Role::from_u32(h.role)
-            && h.run == s.cfg.run.run_id
-        {
-            beats.0[r as usize] = Some(*h);
+        if h.run == s.cfg.run.run_id {
+            beats.update(&h);
         }
     }
     let restarts = front
@@ -294,6 +332,7 @@ pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
         updates: beats.counter(Role::Learner, 1),
         transitions_sent: beats.counter(Role::Actor, 1),
         transitions_received: beats.counter(Role::Learner, 0),
+        transitions_stored: beats.counter(Role::Learner, 6),
         violations: beats.counter(Role::Watchdog, 2),
         vetoes: beats.counter(Role::Watchdog, 1),
         segments_refused: beats.counter(Role::Watchdog, 3),

@@ -180,8 +180,10 @@ pub struct Judge {
 
 impl Judge {
     pub fn new(spec: &TaskSpec, wd: &WatchdogSection, mode: Mode) -> Self {
+        // Half a period by default: the hold must reach the plant before its next tick,
+        // or the plant holds on its own and the watchdog's verdict arrives too late.
         let deadline = if wd.deadline_ms == 0 {
-            CONTROL_PERIOD
+            CONTROL_PERIOD / 2
         } else {
             Duration::from_millis(wd.deadline_ms)
         };
@@ -1093,9 +1095,10 @@ mod tests {
         for t in 1..=2 {
             let f = frame(1, t, 0);
             j.on_frame(&f, now);
-            assert_eq!(j.deadline(), Some(now + 100 * MS));
-            assert!(j.poll(now + 99 * MS).is_none());
-            let c = j.poll(now + 100 * MS).unwrap();
+            // Default: half a control period.
+            assert_eq!(j.deadline(), Some(now + 50 * MS));
+            assert!(j.poll(now + 49 * MS).is_none());
+            let c = j.poll(now + 50 * MS).unwrap();
             assert_eq!(verdict(&c), Verdict::Hold);
             assert_eq!(c.source, Source::Hold as u32);
             assert_eq!(Reason::from_u32(c.reason), Reason::MissedDeadline);
