@@ -358,3 +358,94 @@ fn fill_counters(c: &mut [u64; 8], actor: &Actor, sent: u64, waits: u64) {
     c[6] = actor.episodes;
     c[7] = actor.successes;
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn actor() -> Actor {
+        let cfg = AgentConfig {
+            obs_dim: 4,
+            act_dim: 2,
+            gripper_actions: 2,
+            hidden: 16,
+            ..AgentConfig::default()
+        };
+        Actor::new(cfg, false, 7).unwrap()
+    }
+
+    fn frame(episode: u64, step: u32, flags: u32, applied: Source) -> Frame {
+        let mut f = Frame::zeroed();
+        f.id.episode = episode;
+        f.id.step = step;
+        f.obs_dim = 4;
+        f.act_dim = 3;
+        f.obs[0] = step as f32;
+        f.flags = flags;
+        f.applied_source = applied as u32;
+        f
+    }
+
+    #[test]
+    fn the_step_before_an_applied_intervention_is_labelled() {
+        let mut a = actor();
+        let mut out = VecDeque::new();
+        a.on_frame(&frame(0, 0, frame::FIRST, Source::None), None, &mut out)
+            .unwrap();
+        a.on_frame(&frame(0, 1, 0, Source::Policy), None, &mut out)
+            .unwrap();
+        assert!(out.is_empty(), "held back until the next source is known");
+        a.on_frame(&frame(0, 2, 0, Source::Intervention), None, &mut out)
+            .unwrap();
+        let t = out.pop_front().unwrap();
+        assert_eq!((t.obs[0], t.next_obs[0]), (0.0, 1.0));
+        assert_ne!(t.flags & flags::PRE_INTERVENTION, 0);
+        assert_eq!(t.flags & flags::INTERVENTION, 0);
+        // The intervention step itself is an intervention transition, not "pre".
+        a.on_frame(&frame(0, 3, 0, Source::Intervention), None, &mut out)
+            .unwrap();
+        let t = out.pop_front().unwrap();
+        assert_ne!(t.flags & flags::INTERVENTION, 0);
+        assert_eq!(t.flags & flags::PRE_INTERVENTION, 0);
+    }
+
+    #[test]
+    fn a_workspace_exit_closes_the_episode_as_a_terminal_violation() {
+        let mut a = actor();
+        let mut out = VecDeque::new();
+        a.on_frame(&frame(0, 0, frame::FIRST, Source::None), None, &mut out)
+            .unwrap();
+        a.on_frame(&frame(0, 1, 0, Source::Policy), None, &mut out)
+            .unwrap();
+        let mut next = frame(1, 0, frame::FIRST, Source::None);
+        next.prev_end = EpisodeEnd::Terminated as u32;
+        next.prev_reason = Reason::WorkspaceExit as u32;
+        a.on_frame(&next, None, &mut out).unwrap();
+        let t = out.pop_front().unwrap();
+        assert_eq!(t.done, 1);
+        assert_ne!(t.flags & flags::SAFETY_VIOLATION, 0);
+        assert_eq!(t.next_obs[0], 1.0);
+        assert!(out.is_empty());
+    }
+
+    #[test]
+    fn an_intervention_replaces_the_policy_action_and_a_done_frame_asks_for_reset() {
+        let mut a = actor();
+        let mut out = VecDeque::new();
+        let f = frame(0, 0, frame::FIRST, Source::None);
+        let mut iv = Intervention::zeroed();
+        iv.id = f.id;
+        iv.active = 1;
+        iv.action[..3].copy_from_slice(&[0.5, -0.5, 1.0]);
+        let m = a.on_frame(&f, Some(&iv), &mut out).unwrap();
+        assert_eq!(Source::from_u32(m.source), Source::Intervention);
+        assert_eq!(&m.intervention[..3], &[0.5, -0.5, 1.0]);
+        assert!(m.policy[..2].iter().all(|x| x.abs() <= 1.0));
+        let done = frame(0, 1, frame::DONE | frame::SUCCESS, Source::Intervention);
+        let m = a.on_frame(&done, None, &mut out).unwrap();
+        assert_eq!(Source::from_u32(m.source), Source::None);
+        let t = out.pop_front().unwrap();
+        assert_eq!(t.done, 1);
+        assert_ne!(t.flags & flags::SUCCESS, 0);
+    }
+}
