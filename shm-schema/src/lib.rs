@@ -946,12 +946,15 @@ fn value(v: &str) -> Result<AttributeValue, SchemaError> {
 }
 
 /// Waits on a listener for up to `timeout`, draining every pending notification. Returns
-/// false on timeout.
+/// false on timeout. A signal (the supervisor's SIGINT) ends the wait like a timeout, so the
+/// loop sees its stop flag and stops cleanly instead of failing.
 pub fn wait<S: Service>(l: &Listener<S>, timeout: Duration) -> Result<bool, SchemaError> {
+    use iceoryx2::port::listener::ListenerWaitError;
     let mut got = false;
-    l.timed_wait(|_| got = true, timeout)
-        .map_err(ipc("waiting"))?;
-    Ok(got)
+    match l.timed_wait(|_| got = true, timeout) {
+        Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(got),
+        Err(e) => Err(ipc("waiting")(e)),
+    }
 }
 
 /// Removes the shared-memory resources of every dead gains node (a crashed run). Returns how

@@ -146,3 +146,47 @@ fn main_inner(role: Role, run: fn(&RoleCtx) -> anyhow::Result<()>) -> anyhow::Re
     tracing::info!(ok = r.is_ok(), "stopped");
     r
 }
+
+/// Latency samples of a benchmark run (`[run] record_latency`): preallocated once, so the
+/// control loop never allocates; samples past the capacity are counted, not stored. Written
+/// at stop as little-endian u64 nanoseconds.
+pub struct LatencyLog {
+    samples: Vec<u64>,
+    dropped: u64,
+}
+
+impl LatencyLog {
+    /// `None` unless the run records latency.
+    pub fn new(cfg: &RunConfig, capacity: usize) -> Option<Self> {
+        cfg.run.record_latency.then(|| Self {
+            samples: Vec::with_capacity(capacity),
+            dropped: 0,
+        })
+    }
+
+    #[inline]
+    pub fn record(&mut self, ns: u64) {
+        if self.samples.len() < self.samples.capacity() {
+            self.samples.push(ns);
+        } else {
+            self.dropped += 1;
+        }
+    }
+
+    pub fn write(&self, path: &Path) -> std::io::Result<()> {
+        let bytes: Vec<u8> = self.samples.iter().flat_map(|s| s.to_le_bytes()).collect();
+        std::fs::write(path, bytes)?;
+        if self.dropped > 0 {
+            tracing::warn!(dropped = self.dropped, "latency samples past the capacity");
+        }
+        Ok(())
+    }
+
+    /// Reads a file written by [`LatencyLog::write`].
+    pub fn read(path: &Path) -> std::io::Result<Vec<u64>> {
+        let b = std::fs::read(path)?;
+        Ok(b.chunks_exact(8)
+            .map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes")))
+            .collect())
+    }
+}

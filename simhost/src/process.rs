@@ -11,7 +11,7 @@ use std::time::Duration;
 use anyhow::{Context, Result, bail};
 use iceoryx2::prelude::*;
 use shm_schema::config::Mode;
-use shm_schema::process::{HeartbeatSender, RoleCtx};
+use shm_schema::process::{HeartbeatSender, LatencyLog, RoleCtx};
 use shm_schema::{
     Channel, Command, EpisodeEnd, Facts, Frame, MAX_ACT, Reason, Role, Source, StepId, Verdict,
     frame, now_ns,
@@ -231,6 +231,8 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
         bus.notifier(Role::Watchdog)?,
     ];
     let mut hb = HeartbeatSender::new(&bus, Role::Simhost, rc.run_id)?;
+    // Round trips (frame published -> its vetted command here): steps plus resets.
+    let mut latency = LatencyLog::new(&ctx.cfg, (2 * rc.steps as usize + 4096).min(1 << 24));
     let publish = |f: &mut Frame| -> Result<()> {
         f.publish_ns = now_ns();
         frames
@@ -251,7 +253,11 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
             Mode::Lockstep => {
                 let mut applied = false;
                 while let Some(c) = commands.receive()? {
+                    let received_ns = now_ns();
                     if plant.apply(&c)? {
+                        if let Some(l) = latency.as_mut() {
+                            l.record(received_ns.saturating_sub(c.frame_publish_ns));
+                        }
                         applied = true;
                         break;
                     }
@@ -287,6 +293,9 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
                 }
                 match newest {
                     Some(c) => {
+                        if let Some(l) = latency.as_mut() {
+                            l.record(now_ns().saturating_sub(c.frame_publish_ns));
+                        }
                         plant.apply(&c)?;
                     }
                     None if plant.frame.has(frame::DONE) => {}
@@ -301,6 +310,11 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
         c[2] = plant.holds;
         c[3] = plant.successes;
         hb.tick()?;
+    }
+    if let Some(l) = &latency {
+        let path = ctx.run_dir.join("latency_loop.bin");
+        l.write(&path)
+            .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
 }

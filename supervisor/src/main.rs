@@ -1,5 +1,6 @@
 //! `gains`: the one command line of the project.
 
+mod bench_runtime;
 mod inprocess;
 mod launch;
 
@@ -169,6 +170,53 @@ enum Bench {
     Sim(BenchSimArgs),
     /// One full GAINS update at batch 256 and one action decision, the PyTorch peer's shapes.
     Learner(BenchLearnerArgs),
+    /// Control-step round trip (frame published -> vetted command applied) of the five
+    /// processes, with the learner idle and with it training at full speed.
+    Loop(BenchRuntimeArgs),
+    /// Weight version published by the learner -> swapped in by the actor.
+    Weights(BenchRuntimeArgs),
+    /// Lockstep steps/s: five processes against the same five roles as threads (local).
+    Pipeline(BenchRuntimeArgs),
+}
+
+#[derive(Args)]
+struct BenchRuntimeArgs {
+    #[arg(long, default_value = "pick-cube")]
+    task: TaskId,
+    /// Environment steps per measured run.
+    #[arg(long, default_value_t = 3000)]
+    steps: u64,
+    /// Round trips / steps at the start of each run left out (start-up).
+    #[arg(long, default_value_t = 200)]
+    skip: u64,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Folder for the bench runs (default: a temporary one, removed afterwards).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    #[arg(long)]
+    json: bool,
+}
+
+fn bench_runtime(
+    a: BenchRuntimeArgs,
+    f: fn(&bench_runtime::BenchOptions) -> Result<serde_json::Value>,
+) -> Result<()> {
+    let opts = bench_runtime::BenchOptions {
+        task: a.task,
+        seed: a.seed,
+        steps: a.steps,
+        skip: a.skip,
+        keep: a.out.is_some(),
+        out: a.out.unwrap_or_else(|| {
+            std::env::temp_dir().join(format!("gains-bench-runtime-{}", std::process::id()))
+        }),
+    };
+    let report = f(&opts)?;
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    }
+    Ok(())
 }
 
 #[derive(Args)]
@@ -206,6 +254,9 @@ fn main() -> Result<()> {
         Cmd::Status(a) => status(a),
         Cmd::Bench(Bench::Sim(a)) => bench_sim(a),
         Cmd::Bench(Bench::Learner(a)) => bench_learner(a),
+        Cmd::Bench(Bench::Loop(a)) => bench_runtime(a, bench_runtime::bench_loop),
+        Cmd::Bench(Bench::Weights(a)) => bench_runtime(a, bench_runtime::bench_weights),
+        Cmd::Bench(Bench::Pipeline(a)) => bench_runtime(a, bench_runtime::bench_pipeline),
     }
 }
 
