@@ -250,7 +250,12 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     let swap = ctx.cfg.actor.weight_swap;
     let (utd, warmup, lag) = (
         u64::from(ctx.cfg.learner.utd),
-        ctx.cfg.learner.warmup,
+        // The learner's rule (learner::effective_warmup): one batch at least.
+        ctx.cfg
+            .learner
+            .warmup
+            .max(actor.cfg.batch_size as u64)
+            .max(1),
         ctx.cfg.actor.max_update_lag,
     );
     // Transitions no learner took yet (none connected, e.g. while it restarts).

@@ -16,9 +16,16 @@ use shm_schema::{Channel, Role, TransitionMsg, now_ns};
 /// Updates done between two drains of the transition queue.
 const UPDATES_PER_DRAIN: u64 = 4;
 
+/// Updates need one batch stored, whatever `learner.warmup` says (the actor paces on the same
+/// number, so a smaller warm-up must not make it wait for updates that cannot come).
+pub fn effective_warmup(warmup: u64, batch_size: usize) -> u64 {
+    warmup.max(batch_size as u64).max(1)
+}
+
 pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     let cfg = actor::agent_config(ctx)?;
     let lc = &ctx.cfg.learner;
+    let warmup = effective_warmup(lc.warmup, cfg.batch_size);
     let mut learner = Learner::open(&ctx.run_dir, &cfg).context("opening the learner")?;
     let resumed = learner.agent.counters();
     tracing::info!(
@@ -101,8 +108,8 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
         }
         let c = learner.agent.counters();
         let stored = c.env_steps.max(learner.buffers.online.len() as u64);
-        let target = if stored >= lc.warmup.max(1) {
-            u64::from(lc.utd) * (stored - lc.warmup) + 1
+        let target = if stored >= warmup {
+            u64::from(lc.utd) * (stored - warmup) + 1
         } else {
             0
         };

@@ -118,6 +118,9 @@ pub struct RunSummary {
     pub stopped_because: String,
 }
 
+/// A supervision-tick callback: the latest heartbeats, and the pid of each role's process.
+pub type TickFn = dyn FnMut(&Beats, &mut dyn FnMut(Role) -> Option<u32>);
+
 /// Options of one supervised run.
 pub struct Supervise {
     pub run_dir: PathBuf,
@@ -128,7 +131,7 @@ pub struct Supervise {
     /// Set by Ctrl-C (or a test) to stop the run.
     pub stop: Arc<AtomicBool>,
     /// Called on every supervision tick (tests kill processes from here).
-    pub on_tick: Option<Box<dyn FnMut(&Beats, &mut dyn FnMut(Role) -> Option<u32>)>>,
+    pub on_tick: Option<Box<TickFn>>,
 }
 
 fn spawn(bin_dir: &Path, run_dir: &Path, role: Role) -> Result<Child> {

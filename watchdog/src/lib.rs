@@ -704,6 +704,13 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> anyhow::Result<()> {
             }
         }
         while let Some(s) = actions.receive().map_err(ipc_err("action"))? {
+            if judge.current().is_none_or(|f| !f.id.same_step(&s.id)) {
+                // The plant, teleop and actor can outrun this loop between the frame drain
+                // above and here: take the frame this action answers before judging it.
+                while let Some(f) = frames.receive().map_err(ipc_err("frame"))? {
+                    judge.on_frame(&f, now);
+                }
+            }
             if let Some(c) = judge.on_action(&s, now) {
                 send(c)?;
             }
