@@ -4,6 +4,8 @@
 //! usage: cargo run --release -p agents --example bench_learner [-- --iters N --no-rss]
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
+    // SAFETY: first statement of main, no other threads yet.
+    unsafe { agents::prepare_process() };
     let mut opts = agents::bench::BenchOptions::default();
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {

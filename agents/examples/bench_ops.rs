@@ -39,6 +39,8 @@ fn time(name: &str, n: usize, mut f: impl FnMut()) {
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
+    // SAFETY: first statement of main, no other threads yet.
+    unsafe { agents::prepare_process() };
     agents::tune_allocator();
     let dev = Device::Cpu;
     let x = Var::from_vec(

@@ -65,23 +65,25 @@ impl ParamGroup {
         }
     }
 
-    /// One Adam step on every parameter; a parameter the loss did not reach is an error.
-    pub(crate) fn step(&mut self, grads: &GradStore, lr: f32) -> Result<(), Error> {
+    /// Advances the step count and returns the coefficients of that step.
+    pub(crate) fn next_coeffs(&mut self, lr: f32) -> AdamCoeffs {
         self.t += 1;
         let t = self.t as i32;
-        let c = AdamCoeffs {
+        AdamCoeffs {
             lr,
             beta1: ADAM_BETA1,
             beta2: ADAM_BETA2,
             eps: ADAM_EPS,
             bc1: 1.0 - ADAM_BETA1.powi(t),
             bc2: 1.0 - ADAM_BETA2.powi(t),
-        };
+        }
+    }
+
+    /// One Adam step on every parameter; a parameter the loss did not reach is an error.
+    pub(crate) fn step(&mut self, grads: &GradStore, lr: f32) -> Result<(), Error> {
+        let c = self.next_coeffs(lr);
         for ((v, m), n) in self.vars.iter().zip(&mut self.moments).zip(&self.names) {
-            let g = grads
-                .get(v.as_tensor())
-                .ok_or_else(|| Error::MissingGradient(n.clone()))?;
-            ops::adam_step(v.as_tensor(), g, m, c)?;
+            adam_var(v, m, n, &[grads], c)?;
         }
         Ok(())
     }
@@ -116,6 +118,28 @@ impl ParamGroup {
         }
         Ok(out)
     }
+}
+
+/// Adam on one parameter with the sum of its gradients in `grads` (the batch halves of a
+/// split update); a parameter the loss did not reach is an error.
+pub(crate) fn adam_var(
+    v: &Var,
+    m: &mut Moments,
+    name: &str,
+    grads: &[&GradStore],
+    c: AdamCoeffs,
+) -> Result<(), Error> {
+    fn get<'g>(g: &'g GradStore, v: &Var, name: &str) -> Result<&'g Tensor, Error> {
+        g.get(v.as_tensor())
+            .ok_or_else(|| Error::MissingGradient(name.to_string()))
+    }
+    let get = |g| get(g, v, name);
+    match grads {
+        [g] => ops::adam_step(v.as_tensor(), get(g)?, m, c)?,
+        [g0, g1] => ops::adam_step_sum(v.as_tensor(), get(g0)?, get(g1)?, m, c)?,
+        _ => return Err(Error::Config("adam: one or two gradient stores".into())),
+    }
+    Ok(())
 }
 
 /// All networks of a learner. Which exist depends on the method (Sirius has no critics,
@@ -164,6 +188,54 @@ pub(crate) struct BatchTensors {
     pub(crate) flags: Vec<u32>,
 }
 
+impl BatchTensors {
+    /// Rows `start..start + len` (a contiguous view of the tensors).
+    pub(crate) fn rows(&self, start: usize, len: usize) -> Result<Self, Error> {
+        let r = start..start + len;
+        Ok(Self {
+            b: len,
+            s: self.s.narrow(0, start, len)?,
+            a: self.a.narrow(0, start, len)?,
+            s2: self.s2.narrow(0, start, len)?,
+            r: self.r[r.clone()].to_vec(),
+            r_grip: self.r_grip[r.clone()].to_vec(),
+            done: self.done[r.clone()].to_vec(),
+            grip: self.grip[r.clone()].to_vec(),
+            flags: self.flags[r].to_vec(),
+        })
+    }
+}
+
+/// One half of a split update's batch with its rows of the noise.
+struct Half {
+    bt: BatchTensors,
+    eps2: Tensor,
+    eps: Tensor,
+    /// Share of the batch's rows.
+    frac: f64,
+}
+
+/// One parameter's Adam step in a split update: the parameter, its moments, its name, the
+/// Polyak target network, the step's coefficients, and the two halves' gradients.
+type AdamJob<'a> = (
+    &'a Var,
+    &'a mut Moments,
+    &'a str,
+    &'a Mlp,
+    AdamCoeffs,
+    [&'a GradStore; 2],
+);
+
+/// What [`Agent::half_critics`] hands to the rest of a split update.
+struct HalfCritics {
+    critic_loss: f32,
+    critic_grads: GradStore,
+    gripper_loss: f32,
+    grip_grads: Option<GradStore>,
+    a_pi: Tensor,
+    log_pi: Tensor,
+}
+
 /// The learner: networks, optimisers, temperature, counters, and a cached [`Policy`].
 #[derive(Debug)]
 pub struct Agent {
@@ -180,6 +252,8 @@ pub struct Agent {
     pub(crate) rng: ChaCha8Rng,
     pub(crate) counters: Counters,
     policy: Option<Policy>,
+    /// Tests: keep the serial update at any thread count.
+    pub(crate) force_serial: bool,
 }
 
 impl Agent {
@@ -247,6 +321,7 @@ impl Agent {
             rng,
             counters: Counters::default(),
             policy: None,
+            force_serial: false,
         })
     }
 
@@ -351,7 +426,12 @@ impl Agent {
     /// `(a, log pi(a|s))` with `a ~ pi(.|s)` reparameterised: `[B, A]` and `[B]`.
     pub(crate) fn sample_actions(&mut self, s: &Tensor) -> Result<(Tensor, Tensor), Error> {
         let eps = self.noise(s.dim(0)?)?;
-        let ap = ops::tanh_gaussian(&self.nets.actor.forward(s)?, &eps)?;
+        self.sample_with(s, &eps)
+    }
+
+    /// As [`Agent::sample_actions`] with given standard-normal noise `eps: [B, A]`.
+    pub(crate) fn sample_with(&self, s: &Tensor, eps: &Tensor) -> Result<(Tensor, Tensor), Error> {
+        let ap = ops::tanh_gaussian(&self.nets.actor.forward(s)?, eps)?;
         let a = self.cfg.act_dim;
         Ok((ap.narrow(1, 0, a)?, ap.narrow(1, a, 1)?.squeeze(1)?))
     }
@@ -373,6 +453,16 @@ impl Agent {
             Method::Ibrl => ibrl::target_action(self, &bt.s2)?,
             _ => self.sample_actions(&bt.s2)?,
         };
+        self.critic_target_from(bt, &a2, &lp2)
+    }
+
+    /// [`Agent::critic_target`] for a given next action `a2` and its `log pi` `lp2`.
+    pub(crate) fn critic_target_from(
+        &self,
+        bt: &BatchTensors,
+        a2: &Tensor,
+        lp2: &Tensor,
+    ) -> Result<Tensor, Error> {
         // AWAC's critic is a plain Q-function: no entropy bonus in its target.
         let alpha = if self.cfg.method == Method::Awac {
             0.0
@@ -380,7 +470,7 @@ impl Agent {
             self.alpha()
         };
         let z = self
-            .target_atoms(&bt.s2, &a2)?
+            .target_atoms(&bt.s2, a2)?
             .flatten_all()?
             .to_vec1::<f32>()?;
         let lp2 = lp2.to_vec1::<f32>()?;
@@ -513,6 +603,11 @@ impl Agent {
             self.counters.updates += 1;
             return Ok(st);
         }
+        if self.splits_update(bt.b) {
+            st = self.update_split(&bt)?;
+            self.counters.updates += 1;
+            return Ok(st);
+        }
         // 1. critics
         let y = self.critic_target(&bt)?;
         let closs = self.critic_loss(&bt, &y)?;
@@ -545,6 +640,159 @@ impl Agent {
         self.polyak()?;
         self.counters.updates += 1;
         Ok(st)
+    }
+
+    /// Whether [`Agent::update`] takes [`Agent::update_split`]: two or more threads, and a
+    /// method whose update is the SAC/GAINS one (AWAC, IBRL and Sirius stay serial).
+    pub(crate) fn splits_update(&self, rows: usize) -> bool {
+        !self.force_serial
+            && crate::threads() >= 2
+            && rows >= 2
+            && matches!(
+                self.cfg.method,
+                Method::Gains | Method::HilSerl | Method::Rlif
+            )
+    }
+
+    /// The update of [`Agent::update`] on two threads: each half of the batch runs the
+    /// critic, gripper and actor losses on its own core with single-threaded kernels, and the
+    /// halves' gradients are summed into the same Adam steps. Same math as the serial update:
+    /// every loss is a mean over rows, so each half's loss is weighted by its share of the
+    /// rows, and the noise is drawn in the serial order; only float summation order differs.
+    /// Barriers: after the critic/gripper gradients, after their Adam + Polyak (the actor
+    /// loss reads the updated critics, as in the serial update), after the actor gradients.
+    pub(crate) fn update_split(&mut self, bt: &BatchTensors) -> Result<UpdateStats, Error> {
+        let (b, lr) = (bt.b, self.cfg.learning_rate);
+        let eps2 = self.noise(b)?;
+        let eps = self.noise(b)?;
+        let cut = b.div_ceil(2);
+        let half = |start: usize, len: usize| -> Result<Half, Error> {
+            Ok(Half {
+                bt: bt.rows(start, len)?,
+                eps2: eps2.narrow(0, start, len)?,
+                eps: eps.narrow(0, start, len)?,
+                frac: len as f64 / b as f64,
+            })
+        };
+        let (h0, h1) = (half(0, cut)?, half(cut, b - cut)?);
+        // 1-2. critic and gripper gradients of each half; the actor's sample (its parameters
+        // do not change before the actor step).
+        let this = &*self;
+        let (c0, c1) = crate::pair::join(|| this.half_critics(&h0), || this.half_critics(&h1));
+        let (c0, c1) = (c0?, c1?);
+        let mut st = UpdateStats {
+            critic_loss: c0.critic_loss + c1.critic_loss,
+            gripper_loss: c0.gripper_loss + c1.gripper_loss,
+            ..Default::default()
+        };
+        // Adam on the critics and the gripper critic, then their Polyak steps (the targets
+        // are not read again in this update), parameters dealt alternately to the threads.
+        let cc = self.opt_critic.next_coeffs(lr);
+        let mut jobs: Vec<AdamJob> = vec![];
+        for (((v, m), n), t) in self
+            .opt_critic
+            .vars
+            .iter()
+            .zip(&mut self.opt_critic.moments)
+            .zip(&self.opt_critic.names)
+            .zip(&self.nets.critics_t)
+        {
+            jobs.push((v, m, n, t, cc, [&c0.critic_grads, &c1.critic_grads]));
+        }
+        if let (Some(opt), Some(gt), Some(g0), Some(g1)) = (
+            &mut self.opt_grip,
+            &self.nets.grip_t,
+            &c0.grip_grads,
+            &c1.grip_grads,
+        ) {
+            let gc = opt.next_coeffs(lr);
+            for ((v, m), n) in opt.vars.iter().zip(&mut opt.moments).zip(&opt.names) {
+                jobs.push((v, m, n, gt, gc, [g0, g1]));
+            }
+        }
+        let tau = self.cfg.polyak_tau;
+        let (mut ja, mut jb) = (vec![], vec![]);
+        for (i, j) in jobs.into_iter().enumerate() {
+            if i % 2 == 0 { ja.push(j) } else { jb.push(j) }
+        }
+        let run = |js: Vec<AdamJob>| {
+            for (v, m, n, t, c, g) in js {
+                adam_var(v, m, n, &g, c)?;
+                ops::polyak(t.theta().as_tensor(), v.as_tensor(), tau)?;
+            }
+            Ok::<(), Error>(())
+        };
+        let (ra, rb) = crate::pair::join(|| run(ja), || run(jb));
+        ra?;
+        rb?;
+        // 3. actor gradients of each half at the updated critics.
+        let this = &*self;
+        let (a0, a1) = crate::pair::join(
+            || this.half_actor(&h0, &c0.a_pi, &c0.log_pi),
+            || this.half_actor(&h1, &c1.a_pi, &c1.log_pi),
+        );
+        let (a0, a1) = (a0?, a1?);
+        let ac = self.opt_actor.next_coeffs(lr);
+        for ((v, m), n) in self
+            .opt_actor
+            .vars
+            .iter()
+            .zip(&mut self.opt_actor.moments)
+            .zip(&self.opt_actor.names)
+        {
+            adam_var(v, m, n, &[&a0.0, &a1.0], ac)?;
+        }
+        st.actor_loss = a0.1 + a1.1;
+        // 4. temperature on the whole batch's log pi, in row order.
+        let mut log_pi = a0.2;
+        log_pi.extend(a1.2);
+        self.temperature_step(&log_pi);
+        st.log_pi = log_pi.iter().sum::<f32>() / log_pi.len().max(1) as f32;
+        st.alpha = self.alpha();
+        Ok(st)
+    }
+
+    /// One half's critic and gripper gradients (losses weighted by the half's share of the
+    /// rows) and the actor's sample at its states.
+    fn half_critics(&self, h: &Half) -> Result<HalfCritics, Error> {
+        let bt = &h.bt;
+        let (a2, lp2) = self.sample_with(&bt.s2, &h.eps2)?;
+        let y = self.critic_target_from(bt, &a2, &lp2)?;
+        let closs = (self.critic_loss(bt, &y)? * h.frac)?;
+        let critic_loss = closs.to_scalar::<f32>()?;
+        let critic_grads = closs.backward()?;
+        let (gripper_loss, grip_grads) = match self.gripper_loss(bt)? {
+            Some(gl) => {
+                let gl = (gl * h.frac)?;
+                (gl.to_scalar::<f32>()?, Some(gl.backward()?))
+            }
+            None => (0.0, None),
+        };
+        let (a_pi, log_pi) = self.sample_with(&bt.s, &h.eps)?;
+        Ok(HalfCritics {
+            critic_loss,
+            critic_grads,
+            gripper_loss,
+            grip_grads,
+            a_pi,
+            log_pi,
+        })
+    }
+
+    /// One half's actor gradient (loss weighted by its share), weighted loss, and log pi.
+    fn half_actor(
+        &self,
+        h: &Half,
+        a_pi: &Tensor,
+        lp: &Tensor,
+    ) -> Result<(GradStore, f32, Vec<f32>), Error> {
+        let q = self.q_min(&h.bt.s, a_pi)?;
+        let loss = ((((lp * self.alpha() as f64)? - q)?.mean_all()?) * h.frac)?;
+        Ok((
+            loss.backward()?,
+            loss.to_scalar::<f32>()?,
+            lp.to_vec1::<f32>()?,
+        ))
     }
 
     /// Gradient norm of every parameter under the loss that trains it, without stepping

@@ -32,6 +32,7 @@ pub mod gains;
 pub mod learner;
 pub mod nn;
 pub mod ops;
+mod pair;
 pub mod simd;
 #[cfg(test)]
 mod tests;
@@ -69,6 +70,21 @@ pub enum Error {
 pub fn threads() -> usize {
     static N: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
     *N.get_or_init(candle_core::utils::get_num_threads)
+}
+
+/// Runs candle's element-wise ops on the calling thread (`CANDLE_NUM_THREADS=1`) unless the
+/// environment sets it. candle 0.11 hands every element-wise op of 64k values or more, such
+/// as the accumulation of each network's parameter gradient (~80k values), to a barrier pool
+/// whose threads spin for each other; at 2 threads on the loaded 2-core machine that took the
+/// update from 11 to 19 ms of CPU. The update parallelises at a coarser grain itself.
+///
+/// # Safety
+/// Writes the environment: call it before the process has other threads (first in `main`).
+pub unsafe fn prepare_process() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // SAFETY: the caller guarantees no other thread reads or writes the environment.
+        unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
+    }
 }
 
 /// Keeps freed memory in the process heap instead of returning it to the kernel (glibc

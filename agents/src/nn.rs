@@ -251,7 +251,11 @@ fn mm(
             && a.len() >= span(a_rs, a_cs, m, k)
             && b.len() >= span(b_rs, b_cs, k, n)
     );
-    let threads = if parallel { crate::threads() } else { 1 };
+    let threads = if parallel {
+        crate::pair::kernel_threads()
+    } else {
+        1
+    };
     let par = if threads > 1 {
         gemm::Parallelism::Rayon(threads)
     } else {

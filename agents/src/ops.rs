@@ -11,7 +11,9 @@
 
 use std::sync::Mutex;
 
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, InplaceOp2, Layout, Shape, Tensor, bail};
+use candle_core::{
+    CpuStorage, CustomOp2, CustomOp3, InplaceOp2, InplaceOp3, Layout, Shape, Tensor, bail,
+};
 
 use crate::simd::{self, multiversion};
 
@@ -52,7 +54,7 @@ fn row_threads(rows: usize) -> usize {
     if rows < 128 {
         1
     } else {
-        crate::threads().min(rows / 64).max(1)
+        crate::pair::kernel_threads().min(rows / 64).max(1)
     }
 }
 
@@ -597,6 +599,81 @@ pub fn adam_step(w: &Tensor, g: &Tensor, state: &mut Moments, c: AdamCoeffs) -> 
     w.inplace_op2(
         &g,
         &AdamOp {
+            state: std::cell::RefCell::new(state),
+            c,
+        },
+    )
+}
+
+multiversion! {
+fn adam_sum_kernel(w: &mut [f32], g0: &[f32], g1: &[f32], m: &mut [f32], v: &mut [f32], c: AdamCoeffs) {
+    let step = c.lr / c.bc1;
+    let inv_bc2 = 1.0 / c.bc2;
+    for i in 0..w.len() {
+        let g = g0[i] + g1[i];
+        m[i] = c.beta1 * m[i] + (1.0 - c.beta1) * g;
+        v[i] = c.beta2 * v[i] + (1.0 - c.beta2) * g * g;
+        w[i] -= step * m[i] / ((v[i] * inv_bc2).sqrt() + c.eps);
+    }
+}
+}
+
+struct AdamSumOp<'a> {
+    state: std::cell::RefCell<&'a mut Moments>,
+    c: AdamCoeffs,
+}
+
+impl InplaceOp3 for AdamSumOp<'_> {
+    fn name(&self) -> &'static str {
+        "adam-sum"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> CResult<()> {
+        let Some((a, b)) = l1.contiguous_offsets() else {
+            bail!("adam: parameter must be contiguous")
+        };
+        let g0 = slice(s2, l2, "adam grad")?;
+        let g1 = slice(s3, l3, "adam grad")?;
+        let CpuStorage::F32(w) = s1 else {
+            bail!("adam: parameter must be f32")
+        };
+        let w = &mut w[a..b];
+        let mut st = self.state.borrow_mut();
+        let Moments { m, v } = &mut **st;
+        if [g0.len(), g1.len(), m.len(), v.len()] != [w.len(); 4] {
+            bail!(
+                "adam: sizes differ (w {}, g {}, m {})",
+                w.len(),
+                g0.len(),
+                m.len()
+            )
+        }
+        adam_sum_kernel(w, g0, g1, m, v, self.c);
+        Ok(())
+    }
+}
+
+/// [`adam_step`] with the gradient `g0 + g1` (two halves of a batch), summed in the same pass.
+pub fn adam_step_sum(
+    w: &Tensor,
+    g0: &Tensor,
+    g1: &Tensor,
+    state: &mut Moments,
+    c: AdamCoeffs,
+) -> CResult<()> {
+    let (g0, g1) = (g0.contiguous()?, g1.contiguous()?);
+    w.inplace_op3(
+        &g0,
+        &g1,
+        &AdamSumOp {
             state: std::cell::RefCell::new(state),
             c,
         },

@@ -656,3 +656,57 @@ fn discrete_action_explores_epsilon_greedily_and_evaluates_greedily() {
     assert_eq!(distinct(&grips(1.0, Mode::Eval)), 1);
     assert_eq!(distinct(&grips(1.0, Mode::Explore)), 2);
 }
+
+/// The two-thread update (batch halves, summed gradients) is the serial update up to float
+/// summation order: losses, every network (targets included), Adam state and temperature.
+#[test]
+fn split_update_matches_the_serial_update() {
+    for method in [Method::Gains, Method::HilSerl, Method::Rlif] {
+        let cfg = AgentConfig {
+            batch_size: 37, // odd: unequal halves
+            ..small(method)
+        };
+        let mut serial = Agent::new(&cfg).unwrap();
+        serial.force_serial = true;
+        let mut split = Agent::new(&cfg).unwrap();
+        for step in 0..3 {
+            let b = batch(&cfg, 40 + step);
+            let s0 = serial.update(&b).unwrap();
+            let bt = split.tensors(&b).unwrap();
+            let s1 = split.update_split(&bt).unwrap();
+            let close = |x: f32, y: f32| (x - y).abs() <= 1e-5 * (1.0 + x.abs().max(y.abs()));
+            for (what, x, y) in [
+                ("critic loss", s0.critic_loss, s1.critic_loss),
+                ("gripper loss", s0.gripper_loss, s1.gripper_loss),
+                ("actor loss", s0.actor_loss, s1.actor_loss),
+                ("alpha", s0.alpha, s1.alpha),
+                ("log pi", s0.log_pi, s1.log_pi),
+            ] {
+                assert!(close(x, y), "{method:?} step {step} {what}: {x} vs {y}");
+            }
+            let nets = |a: &Agent| {
+                let n = &a.nets;
+                let mut v: Vec<&crate::nn::Mlp> = vec![&n.actor];
+                v.extend(n.critics.iter().chain(&n.critics_t));
+                v.extend(n.grip.iter().chain(n.grip_t.iter()));
+                v.into_iter()
+                    .map(|m| (m.name().to_string(), m.snapshot().unwrap().theta))
+                    .collect::<Vec<_>>()
+            };
+            for ((name, p), (_, q)) in nets(&serial).iter().zip(&nets(&split)) {
+                let worst = p
+                    .iter()
+                    .zip(q)
+                    .map(|(x, y)| (x - y).abs())
+                    .fold(0.0f32, f32::max);
+                // Adam's first steps move each weight by ~lr whatever the gradient's size,
+                // so a rounding-level gradient difference may show up at ~lr scale.
+                assert!(worst < 1e-5, "{method:?} step {step} {name}: {worst}");
+            }
+            let m0 = &serial.opt_critic.moments[0].m;
+            let m1 = &split.opt_critic.moments[0].m;
+            assert!(m0.iter().zip(m1).all(|(x, y)| close(*x, *y)));
+            assert_eq!(serial.opt_actor.t, split.opt_actor.t);
+        }
+    }
+}

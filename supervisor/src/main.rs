@@ -152,6 +152,8 @@ struct BenchSimArgs {
 }
 
 fn main() -> Result<()> {
+    // SAFETY: first statement of main, no other threads yet.
+    unsafe { agents::prepare_process() };
     match Cli::parse().cmd {
         Cmd::Expert(a) => expert(a),
         Cmd::Train(a) => train(a),
