@@ -219,3 +219,106 @@ pub fn run_learner_bench(opts: &BenchOptions, run_dir: &Path) -> Result<BenchRep
         transitions_per_buffer: opts.rss_transitions,
     })
 }
+
+/// Writes one GAINS update's inputs and results for `agents/peer_check/compare.py`, which
+/// replays the same update with the PyTorch peer's code on the same weights, batch and noise:
+/// `before.safetensors` (every network's `theta` as [`crate::nn::MlpDims::segments`] lays it
+/// out, the peer batch, the two noise draws `eps_next` (for `a' ~ pi(.|s')`) and `eps` (for
+/// the actor's `a ~ pi(.|s)`), `log_alpha`), `after_serial.safetensors` and
+/// `after_split.safetensors` (networks and `log_alpha` after one serial and one two-thread
+/// update from the same start) and `stats.json` (both updates' losses).
+pub fn dump_one_update(dir: &Path) -> Result<(), Error> {
+    use std::collections::BTreeMap;
+    let io = |e: std::io::Error| Error::Io {
+        path: dir.to_path_buf(),
+        source: e,
+    };
+    std::fs::create_dir_all(dir).map_err(io)?;
+    let cfg = peer_config();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let batch = peer_batch(&cfg, &mut rng);
+    let mut serial = Agent::new(&cfg)?;
+    serial.force_serial = true;
+    let mut split = Agent::new(&cfg)?;
+    // The update draws its noise from the agent's RNG in this order.
+    let (b, a) = (cfg.batch_size, cfg.act_dim);
+    let mut noise_rng = serial.rng.clone();
+    let (mut eps_next, mut eps) = (vec![0.0f32; b * a], vec![0.0f32; b * a]);
+    normal_fill(&mut noise_rng, &mut eps_next);
+    normal_fill(&mut noise_rng, &mut eps);
+
+    type Tensors = BTreeMap<String, (Vec<usize>, Vec<f32>)>;
+    let nets = |ag: &Agent, t: &mut Tensors| -> Result<(), Error> {
+        let n = &ag.nets;
+        let all = std::iter::once(&n.actor)
+            .chain(&n.critics)
+            .chain(&n.critics_t)
+            .chain(n.grip.iter())
+            .chain(n.grip_t.iter());
+        for m in all {
+            let th = m.snapshot()?.theta;
+            t.insert(format!("{}.theta", m.name()), (vec![th.len()], th));
+        }
+        t.insert("log_alpha".into(), (vec![1], vec![ag.log_alpha]));
+        Ok(())
+    };
+    let write = |name: &str, t: &Tensors| -> Result<(), Error> {
+        let path = dir.join(name);
+        let views = t
+            .iter()
+            .map(|(n, (shape, v))| {
+                safetensors::tensor::TensorView::new(
+                    safetensors::tensor::Dtype::F32,
+                    shape.clone(),
+                    bytemuck::cast_slice(v),
+                )
+                .map(|view| (n.clone(), view))
+            })
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| Error::Input(e.to_string()))?;
+        safetensors::serialize_to_file(views, None, &path).map_err(|e| Error::Input(e.to_string()))
+    };
+
+    let mut before = Tensors::new();
+    nets(&serial, &mut before)?;
+    let (o, g) = (cfg.obs_dim, &batch.gripper);
+    before.insert("obs".into(), (vec![b, o], batch.obs.clone()));
+    before.insert("next_obs".into(), (vec![b, o], batch.next_obs.clone()));
+    before.insert("act".into(), (vec![b, a], batch.act.clone()));
+    before.insert("reward".into(), (vec![b], batch.reward.clone()));
+    before.insert("done".into(), (vec![b], batch.done.clone()));
+    before.insert(
+        "gripper".into(),
+        (vec![b], g.iter().map(|&x| x as f32).collect()),
+    );
+    before.insert("eps_next".into(), (vec![b, a], eps_next));
+    before.insert("eps".into(), (vec![b, a], eps));
+    write("before.safetensors", &before)?;
+
+    let log_alpha0 = serial.log_alpha;
+    let h = cfg.target_entropy();
+    let st_serial = serial.update(&batch)?;
+    let bt = split.tensors(&batch)?;
+    let st_split = split.update_split(&bt)?;
+    let mut stats = serde_json::Map::new();
+    for (name, ag, st) in [("serial", &serial, st_serial), ("split", &split, st_split)] {
+        let mut t = Tensors::new();
+        nets(ag, &mut t)?;
+        write(&format!("after_{name}.safetensors"), &t)?;
+        stats.insert(
+            name.into(),
+            serde_json::json!({
+                "critic_loss": st.critic_loss,
+                "gripper_loss": st.gripper_loss,
+                "actor_loss": st.actor_loss,
+                // The peer's -(log_alpha (log pi + H)).mean() at the pre-step log_alpha.
+                "temperature_loss": -log_alpha0 * (st.log_pi + h),
+                "log_pi": st.log_pi,
+                "alpha": st.alpha,
+            }),
+        );
+    }
+    let text = serde_json::to_string_pretty(&stats).map_err(|e| Error::Input(e.to_string()))?;
+    std::fs::write(dir.join("stats.json"), text).map_err(io)?;
+    Ok(())
+}

@@ -710,3 +710,38 @@ fn split_update_matches_the_serial_update() {
         }
     }
 }
+
+/// `gains bench learner --dump-dir` writes what agents/peer_check/compare.py reads.
+#[test]
+fn one_update_dump_for_the_peer_check_is_complete() {
+    let dir = tempfile::tempdir().unwrap();
+    crate::bench::dump_one_update(dir.path()).unwrap();
+    let before = std::fs::read(dir.path().join("before.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&before).unwrap();
+    for name in [
+        "actor.theta",
+        "critic0.theta",
+        "critic1_target.theta",
+        "grip_target.theta",
+        "obs",
+        "eps_next",
+        "eps",
+        "log_alpha",
+    ] {
+        assert!(st.tensor(name).is_ok(), "before.safetensors lacks {name}");
+    }
+    for f in ["after_serial.safetensors", "after_split.safetensors"] {
+        assert!(dir.path().join(f).exists(), "{f}");
+    }
+    let stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("stats.json")).unwrap())
+            .unwrap();
+    let (a, b) = (
+        &stats["serial"]["critic_loss"],
+        &stats["split"]["critic_loss"],
+    );
+    assert!(
+        (a.as_f64().unwrap() - b.as_f64().unwrap()).abs() < 1e-5,
+        "{a} vs {b}"
+    );
+}

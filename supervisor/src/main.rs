@@ -135,6 +135,10 @@ struct BenchLearnerArgs {
     no_rss: bool,
     #[arg(long)]
     json: bool,
+    /// Instead of timing: write one update's inputs and results to DIR for
+    /// agents/peer_check/compare.py (the numerical comparison with the PyTorch peer).
+    #[arg(long)]
+    dump_dir: Option<std::path::PathBuf>,
 }
 
 #[derive(Args)]
@@ -237,6 +241,12 @@ fn train(a: TrainArgs) -> Result<()> {
 }
 
 fn bench_learner(a: BenchLearnerArgs) -> Result<()> {
+    if let Some(dir) = &a.dump_dir {
+        agents::bench::dump_one_update(dir)
+            .with_context(|| format!("dumping one update to {}", dir.display()))?;
+        println!("wrote one update's inputs and results to {}", dir.display());
+        return Ok(());
+    }
     let mut opts = agents::bench::BenchOptions {
         iters: a.iters,
         ..Default::default()
