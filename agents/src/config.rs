@@ -179,6 +179,15 @@ pub struct AgentConfig {
     /// instead of the Double-DQN argmax, which alone never tries an action it rates lower
     /// (HIL-SERL leans on interventions for that). Not in the paper's table.
     pub gripper_epsilon: f32,
+    /// Steps a random discrete action, once drawn, is kept (1 = plain epsilon-greedy). A
+    /// gripper opened or closed for one 0.1 s step barely moves, so a single random step
+    /// never shows the critic what a grasp is worth. Not in the paper's table.
+    pub gripper_explore_hold: u32,
+    /// Observation normalisation `(obs - obs_shift) * obs_scale`, applied by the learner and
+    /// the policy alike; empty = raw observations. The in-process trainer fits it to the
+    /// warm-up transitions. Not in the paper.
+    pub obs_shift: Vec<f32>,
+    pub obs_scale: Vec<f32>,
     pub online_capacity: usize,
     pub intervention_capacity: usize,
     /// Fraction of each batch drawn from the intervention buffer (HIL-SERL's 50/50).
@@ -213,6 +222,9 @@ impl Default for AgentConfig {
             target_entropy: None,
             gripper_change_penalty: 0.05,
             gripper_epsilon: 0.1,
+            gripper_explore_hold: 1,
+            obs_shift: Vec::new(),
+            obs_scale: Vec::new(),
             online_capacity: 1_000_000,
             intervention_capacity: 1_000_000,
             intervention_fraction: 0.5,
@@ -230,6 +242,26 @@ impl AgentConfig {
         let cfg: Self = toml::from_str(s).map_err(|e| Error::Config(e.to_string()))?;
         cfg.validate()?;
         Ok(cfg)
+    }
+
+    /// This config with the keys of a partial TOML document replaced (tables merge key by
+    /// key), e.g. `batch_size = 128` or `[ablation]\npessimistic_exploration = false`.
+    pub fn with_overrides(&self, toml_src: &str) -> Result<Self, Error> {
+        fn merge(base: &mut toml::Table, over: toml::Table) {
+            for (k, v) in over {
+                match (base.get_mut(&k), v) {
+                    (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+                    (_, v) => {
+                        base.insert(k, v);
+                    }
+                }
+            }
+        }
+        let err = |e: &dyn std::fmt::Display| Error::Config(e.to_string());
+        let mut base: toml::Table = toml::from_str(&self.to_toml_string()?).map_err(|e| err(&e))?;
+        let over: toml::Table = toml::from_str(toml_src).map_err(|e| err(&e))?;
+        merge(&mut base, over);
+        Self::from_toml_str(&toml::to_string(&base).map_err(|e| err(&e))?)
     }
 
     pub fn to_toml_string(&self) -> Result<String, Error> {
@@ -264,6 +296,21 @@ impl AgentConfig {
         self.critics * self.atoms() - self.drop_per_critic * self.critics
     }
 
+    /// Writes the normalised observation rows of `obs` into `out` (a copy when there is no
+    /// normalisation).
+    pub fn normalize_obs(&self, obs: &[f32], out: &mut Vec<f32>) {
+        out.clear();
+        out.extend_from_slice(obs);
+        if self.obs_scale.is_empty() {
+            return;
+        }
+        for row in out.chunks_exact_mut(self.obs_dim) {
+            for ((x, m), s) in row.iter_mut().zip(&self.obs_shift).zip(&self.obs_scale) {
+                *x = (*x - m) * s;
+            }
+        }
+    }
+
     pub fn target_entropy(&self) -> f32 {
         self.target_entropy.unwrap_or(-(self.act_dim as f32) / 2.0)
     }
@@ -288,6 +335,19 @@ impl AgentConfig {
         .any(|v| !(0.0..=1.0).contains(v))
         {
             return bad("tau_th, intervention_fraction and gripper_epsilon must lie in [0, 1]");
+        }
+        if self.obs_shift.len() != self.obs_scale.len()
+            || !(self.obs_shift.is_empty() || self.obs_shift.len() == self.obs_dim)
+            || self
+                .obs_shift
+                .iter()
+                .chain(&self.obs_scale)
+                .any(|v| !v.is_finite())
+        {
+            return bad("obs_shift and obs_scale must both be empty or obs_dim finite values");
+        }
+        if self.gripper_explore_hold == 0 {
+            return bad("gripper_explore_hold must be at least 1");
         }
         if self.gripper_actions == 1 {
             return bad("gripper_actions must be 0 (none) or at least 2");
@@ -341,5 +401,14 @@ mod tests {
         assert!(!p.distributional(), "baselines use scalar critics");
         assert!(AgentConfig::from_toml_str("quantiles = 0").is_err());
         assert!(AgentConfig::from_toml_str("no_such_key = 1").is_err());
+        let o = c
+            .with_overrides("batch_size = 64\n[ablation]\ndistributional = false\n")
+            .unwrap();
+        assert_eq!((o.batch_size, o.ablation.distributional), (64, false));
+        assert!(
+            o.ablation.pessimistic_exploration,
+            "other table keys are kept"
+        );
+        assert!(c.with_overrides("no_such_key = 1").is_err());
     }
 }

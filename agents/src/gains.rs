@@ -147,6 +147,8 @@ pub struct UpdateStats {
     pub actor_loss: f32,
     pub alpha: f32,
     pub log_pi: f32,
+    /// Mean Bellman target of the continuous critics (the scale of the learned Q).
+    pub target_mean: f32,
 }
 
 /// Batch fields as tensors plus the method's rewards.
@@ -250,6 +252,18 @@ impl Agent {
         })
     }
 
+    /// Sets the observation normalisation (see [`AgentConfig::obs_shift`]); policies built
+    /// afterwards use it too.
+    pub fn set_obs_normalization(&mut self, shift: Vec<f32>, scale: Vec<f32>) -> Result<(), Error> {
+        let mut cfg = self.cfg.clone();
+        cfg.obs_shift = shift;
+        cfg.obs_scale = scale;
+        cfg.validate()?;
+        self.cfg = cfg;
+        self.policy = None;
+        Ok(())
+    }
+
     pub(crate) fn invalidate_policy(&mut self) {
         self.policy = None;
     }
@@ -312,6 +326,11 @@ impl Agent {
             return Err(Error::Input(format!("gripper action {g} out of range")));
         }
         let dev = Device::Cpu;
+        let norm = |x: &[f32]| {
+            let mut v = Vec::with_capacity(x.len());
+            self.cfg.normalize_obs(x, &mut v);
+            v
+        };
         let r: Vec<f32> = batch
             .reward
             .iter()
@@ -331,9 +350,9 @@ impl Agent {
             .collect();
         Ok(BatchTensors {
             b,
-            s: Tensor::from_slice(&batch.obs, (b, o), &dev)?,
+            s: Tensor::from_vec(norm(&batch.obs), (b, o), &dev)?,
             a: Tensor::from_slice(&batch.act, (b, a), &dev)?,
-            s2: Tensor::from_slice(&batch.next_obs, (b, o), &dev)?,
+            s2: Tensor::from_vec(norm(&batch.next_obs), (b, o), &dev)?,
             r,
             r_grip,
             done: batch.done.clone(),
@@ -515,6 +534,7 @@ impl Agent {
         }
         // 1. critics
         let y = self.critic_target(&bt)?;
+        st.target_mean = y.mean_all()?.to_scalar::<f32>()?;
         let closs = self.critic_loss(&bt, &y)?;
         st.critic_loss = closs.to_scalar::<f32>()?;
         let grads = closs.backward()?;
@@ -915,6 +935,12 @@ pub struct Policy {
     score: Vec<f32>,
     grip_q: Vec<f32>,
     grip_epsilon: f32,
+    grip_hold: u32,
+    obs_shift: Vec<f32>,
+    obs_scale: Vec<f32>,
+    nobs: Vec<f32>,
+    /// The random discrete action being held while exploring, and for how many more steps.
+    held_grip: Option<(u32, u32)>,
 }
 
 impl Policy {
@@ -954,6 +980,11 @@ impl Policy {
             score: vec![0.0; n],
             grip_q: vec![0.0; cfg.gripper_actions],
             grip_epsilon: cfg.gripper_epsilon,
+            grip_hold: cfg.gripper_explore_hold,
+            obs_shift: cfg.obs_shift.clone(),
+            obs_scale: cfg.obs_scale.clone(),
+            nobs: vec![0.0; o],
+            held_grip: None,
             w,
         })
     }
@@ -962,12 +993,30 @@ impl Policy {
         self.w.version
     }
 
+    /// Takes newer weights of the same shapes, keeping the RNG and any held exploratory
+    /// discrete action (an actor swapping weights mid-episode).
+    pub fn set_weights(&mut self, w: PolicyWeights) -> Result<(), Error> {
+        let same = w.actor.dims == self.w.actor.dims
+            && w.critics.len() == self.w.critics.len()
+            && w.critics
+                .iter()
+                .zip(&self.w.critics)
+                .all(|(a, b)| a.dims == b.dims)
+            && w.grip.as_ref().map(|g| g.dims) == self.w.grip.as_ref().map(|g| g.dims)
+            && w.bc.as_ref().map(|g| g.dims) == self.w.bc.as_ref().map(|g| g.dims);
+        if !same {
+            return Err(Error::Config("policy weights of other shapes".into()));
+        }
+        self.w = w;
+        Ok(())
+    }
+
     /// Explore: GAINS samples N candidates from pi, scores each by the mean of its sorted
     /// atoms with tau_j <= tau_th (min over critics) and executes the best (Eq. pessimistic
     /// exploration); IBRL and the other baselines as in [`Selection`]. Eval: `tanh(mu)`.
     /// The gripper action is the discrete critic's argmax.
     pub fn act(&mut self, obs: &[f32], mode: Mode) -> Result<Decision, Error> {
-        let (o, a) = (self.obs_dim, self.act_dim);
+        let o = self.obs_dim;
         if obs.len() != o {
             return Err(Error::Input(format!(
                 "observation has {} values, policy wants {o}",
@@ -977,15 +1026,44 @@ impl Policy {
         if obs.iter().any(|v| !v.is_finite()) {
             return Err(Error::Input("observation is not finite".into()));
         }
+        let mut nobs = std::mem::take(&mut self.nobs);
+        self.normalize(obs, &mut nobs);
+        let d = self.act_normalized(&nobs, mode);
+        self.nobs = nobs;
+        d
+    }
+
+    fn normalize(&self, obs: &[f32], out: &mut [f32]) {
+        out.copy_from_slice(obs);
+        if !self.obs_scale.is_empty() {
+            for ((x, m), s) in out.iter_mut().zip(&self.obs_shift).zip(&self.obs_scale) {
+                *x = (*x - m) * s;
+            }
+        }
+    }
+
+    fn act_normalized(&mut self, obs: &[f32], mode: Mode) -> Result<Decision, Error> {
+        let (o, a) = (self.obs_dim, self.act_dim);
         self.w
             .actor
             .forward(obs, 1, &mut self.scratch, &mut self.head);
         let mut gripper = self.gripper(obs);
         if mode == Mode::Explore
             && let Some(g) = gripper.as_mut()
-            && self.rng.random::<f32>() < self.grip_epsilon
         {
-            *g = self.rng.random_range(0..self.grip_q.len() as u32);
+            match self.held_grip {
+                Some((h, left)) if left > 0 => {
+                    *g = h;
+                    self.held_grip = Some((h, left - 1));
+                }
+                _ => {
+                    self.held_grip = None;
+                    if self.rng.random::<f32>() < self.grip_epsilon {
+                        *g = self.rng.random_range(0..self.grip_q.len() as u32);
+                        self.held_grip = Some((*g, self.grip_hold - 1));
+                    }
+                }
+            }
         }
         if mode == Mode::Eval {
             let action = self.head[..a].iter().map(|m| m.tanh()).collect();
@@ -1072,11 +1150,14 @@ impl Policy {
                 z.resize(n * self.atoms, 0.0);
             }
         }
+        let mut nobs = std::mem::take(&mut self.nobs);
+        self.normalize(obs, &mut nobs);
         for c in 0..n {
             let row = &mut self.x[c * (o + a)..(c + 1) * (o + a)];
-            row[..o].copy_from_slice(obs);
+            row[..o].copy_from_slice(&nobs);
             row[o..].copy_from_slice(&actions[c * a..(c + 1) * a]);
         }
+        self.nobs = nobs;
         self.score_candidates(n);
         Ok(argmax(&self.score[..n]))
     }

@@ -656,3 +656,27 @@ fn discrete_action_explores_epsilon_greedily_and_evaluates_greedily() {
     assert_eq!(distinct(&grips(1.0, Mode::Eval)), 1);
     assert_eq!(distinct(&grips(1.0, Mode::Explore)), 2);
 }
+
+#[test]
+fn random_discrete_action_is_held_for_gripper_explore_hold_steps() {
+    let cfg = AgentConfig {
+        gripper_epsilon: 1.0,
+        gripper_explore_hold: 4,
+        ..small(Method::Gains)
+    };
+    let agent = Agent::new(&cfg).unwrap();
+    let mut p = crate::Policy::new(&cfg, agent.weights().unwrap(), 5).unwrap();
+    let obs = vec![0.1f32; cfg.obs_dim];
+    let g: Vec<u32> = (0..400)
+        .map(|_| p.act(&obs, Mode::Explore).unwrap().gripper.unwrap())
+        .collect();
+    // Every draw covers four steps: each block of four is constant, and blocks differ.
+    assert!(g.chunks(4).all(|c| c.iter().all(|&x| x == c[0])), "{g:?}");
+    let blocks: std::collections::BTreeSet<u32> = g.chunks(4).map(|c| c[0]).collect();
+    assert_eq!(blocks.len(), 2);
+    // New weights keep the hold going.
+    let mut p = crate::Policy::new(&cfg, agent.weights().unwrap(), 5).unwrap();
+    let first = p.act(&obs, Mode::Explore).unwrap().gripper;
+    p.set_weights(agent.weights().unwrap()).unwrap();
+    assert_eq!(p.act(&obs, Mode::Explore).unwrap().gripper, first);
+}

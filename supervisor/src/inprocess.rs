@@ -43,6 +43,9 @@ pub struct TrainOptions {
     /// The acting policy takes the learner's weights every this many updates, as an
     /// asynchronous actor would (a weight snapshot per step would dominate the run time).
     pub sync_every: u64,
+    /// Fit the agent's observation normalisation (mean, std floored at `OBS_STD_FLOOR`) to
+    /// the observations seen during warm-up, before the first update.
+    pub obs_norm: bool,
     pub out: PathBuf,
     pub agent: AgentConfig,
 }
@@ -57,11 +60,103 @@ pub struct EvalPoint {
     pub violation_rate: f64,
     pub mean_episode_len: f64,
     pub wall_s: f64,
-    /// The last update's losses and temperature.
+    /// Training episodes finished since the previous evaluation: how many, and the share
+    /// that ended in success / in a safety violation.
+    pub train_episodes: u32,
+    pub train_success_rate: f64,
+    pub train_violation_rate: f64,
+    /// Share of the window's environment steps under expert control.
+    pub intervention_ratio: f64,
+    /// Share of the policy's own (exploring) steps that commanded the gripper closed.
+    pub grip_close_rate: f64,
+    /// Means over the window's updates (0 before the first update).
     pub critic_loss: f32,
+    pub gripper_loss: f32,
     pub actor_loss: f32,
+    pub log_pi: f32,
+    /// Mean Bellman target of the continuous critics.
+    pub target_mean: f32,
+    /// Temperature after the last update.
     pub alpha: f32,
 }
+
+/// Smallest standard deviation the observation normalisation divides by (5 cm, 0.05 rad):
+/// a component that barely moved during warm-up (a resting cube's height) must not blow up
+/// once it does move.
+pub const OBS_STD_FLOOR: f64 = 0.05;
+
+/// Per-component mean and `1 / max(std, OBS_STD_FLOOR)` of the observations seen.
+#[derive(Default)]
+struct ObsStats {
+    n: u64,
+    sum: Vec<f64>,
+    sq: Vec<f64>,
+}
+
+impl ObsStats {
+    fn add(&mut self, obs: &[f32]) {
+        if self.sum.is_empty() {
+            self.sum = vec![0.0; obs.len()];
+            self.sq = vec![0.0; obs.len()];
+        }
+        self.n += 1;
+        for ((s, q), &x) in self.sum.iter_mut().zip(&mut self.sq).zip(obs) {
+            *s += f64::from(x);
+            *q += f64::from(x) * f64::from(x);
+        }
+    }
+
+    fn shift_scale(&self) -> (Vec<f32>, Vec<f32>) {
+        let n = self.n.max(1) as f64;
+        self.sum
+            .iter()
+            .zip(&self.sq)
+            .map(|(&s, &q)| {
+                let m = s / n;
+                let sd = (q / n - m * m).max(0.0).sqrt().max(OBS_STD_FLOOR);
+                (m as f32, (1.0 / sd) as f32)
+            })
+            .unzip()
+    }
+}
+
+/// Sums over one evaluation window.
+#[derive(Default)]
+struct Window {
+    episodes: u32,
+    returns: f64,
+    successes: u32,
+    violations: u32,
+    steps: u64,
+    interv_steps: u64,
+    policy_steps: u64,
+    grip_close: u64,
+    updates: u32,
+    critic_loss: f64,
+    gripper_loss: f64,
+    actor_loss: f64,
+    log_pi: f64,
+    target_mean: f64,
+}
+
+impl Window {
+    fn add_update(&mut self, s: &agents::UpdateStats) {
+        self.updates += 1;
+        self.critic_loss += f64::from(s.critic_loss);
+        self.gripper_loss += f64::from(s.gripper_loss);
+        self.actor_loss += f64::from(s.actor_loss);
+        self.log_pi += f64::from(s.log_pi);
+        self.target_mean += f64::from(s.target_mean);
+    }
+
+    fn mean(&self, v: f64) -> f32 {
+        (v / f64::from(self.updates.max(1))) as f32
+    }
+}
+
+const METRICS_HEADER: &str = "env_steps,updates,train_episodes,train_return,train_success_rate,\
+train_violation_rate,intervention_ratio,grip_close_rate,critic_loss,gripper_loss,actor_loss,\
+log_pi,target_mean,alpha,eval_success_rate,eval_violation_rate,eval_episode_len,wall_s";
 
 #[derive(Clone, Debug, Serialize)]
 pub struct TrainReport {
@@ -189,12 +284,14 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
     let mut rng = ChaCha8Rng::seed_from_u64(opt.seed ^ 0x5EED);
     let mut batch = Batch::default();
     let mut action = vec![0.0f32; spec.action.dim()];
-    write_config(opt)?;
-    let mut metrics = std::fs::File::create(opt.out.join("eval.csv"))?;
+    write_config(opt, &opt.agent)?;
+    let mut eval_csv = std::fs::File::create(opt.out.join("eval.csv"))?;
     writeln!(
-        metrics,
-        "env_steps,updates,success_rate,violation_rate,mean_episode_len,wall_s"
+        eval_csv,
+        "env_steps,updates,train_return,success_rate,violation_rate,mean_episode_len,wall_s"
     )?;
+    let mut metrics = std::fs::File::create(opt.out.join("metrics.csv"))?;
+    writeln!(metrics, "{METRICS_HEADER}")?;
 
     let start = Instant::now();
     let (mut steps, mut updates, mut episodes, mut interv_steps, mut violations) =
@@ -214,7 +311,9 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
     let mut policy = snapshot_policy(&agent, opt.seed)?;
     let mut policy_version = 0u64;
     let mut last = agents::UpdateStats::default();
-    let (mut ep_return, mut returns_sum, mut returns_n) = (0.0f64, 0.0f64, 0u32);
+    let mut ep_return = 0.0f64;
+    let mut win = Window::default();
+    let mut obs_stats = ObsStats::default();
     while steps < opt.steps {
         let mut obs = env.reset().to_vec();
         episodes += 1;
@@ -245,19 +344,25 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                 interv_steps += 1;
             } else {
                 if updates >= policy_version + opt.sync_every {
-                    policy = snapshot_policy(&agent, opt.seed ^ updates)?;
+                    policy.set_weights(agent.weights()?)?;
                     policy_version = updates;
                 }
                 let d = policy.act(&obs, Mode::Explore)?;
                 to_env_action(&d, &mut action);
+                win.policy_steps += 1;
+                win.grip_close += u64::from(d.gripper == Some(1));
             }
             let o = env.step(&action)?;
             steps += 1;
+            win.steps += 1;
+            win.interv_steps += u64::from(intervening);
             agent.count_env_steps(1);
             ep_return += f64::from(o.reward);
             if o.terminated || o.truncated {
-                returns_sum += ep_return;
-                returns_n += 1;
+                win.returns += ep_return;
+                win.episodes += 1;
+                win.successes += u32::from(o.success);
+                win.violations += u32::from(o.violation.is_some());
                 ep_return = 0.0;
             }
             if o.dense_reward > best + 1e-3 {
@@ -307,10 +412,20 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
             has_pending = true;
             obs.copy_from_slice(env.obs());
 
+            if opt.obs_norm && steps <= opt.warmup {
+                obs_stats.add(&obs);
+                if steps == opt.warmup.max(1) {
+                    let (shift, scale) = obs_stats.shift_scale();
+                    agent.set_obs_normalization(shift, scale)?;
+                    policy = snapshot_policy(&agent, opt.seed ^ 0x0B5)?;
+                    write_config(opt, agent.config())?;
+                }
+            }
             if steps >= opt.warmup {
                 for _ in 0..opt.utd {
                     buffers.sample(&mut rng, opt.agent.batch_size, &mut batch)?;
                     last = agent.update(&batch)?;
+                    win.add_update(&last);
                     updates += 1;
                 }
             }
@@ -321,20 +436,29 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                     opt.seed.wrapping_add(1_000_003),
                     opt.eval_trials,
                 )?;
+                let eps = f64::from(win.episodes.max(1));
                 let p = EvalPoint {
                     env_steps: steps,
-                    train_return: returns_sum / f64::from(returns_n.max(1)),
+                    train_return: win.returns / eps,
                     updates,
                     success_rate: sr,
                     violation_rate: vr,
                     mean_episode_len: len,
                     wall_s: start.elapsed().as_secs_f64(),
-                    critic_loss: last.critic_loss,
-                    actor_loss: last.actor_loss,
+                    train_episodes: win.episodes,
+                    train_success_rate: f64::from(win.successes) / eps,
+                    train_violation_rate: f64::from(win.violations) / eps,
+                    intervention_ratio: win.interv_steps as f64 / win.steps.max(1) as f64,
+                    grip_close_rate: win.grip_close as f64 / win.policy_steps.max(1) as f64,
+                    critic_loss: win.mean(win.critic_loss),
+                    gripper_loss: win.mean(win.gripper_loss),
+                    actor_loss: win.mean(win.actor_loss),
+                    log_pi: win.mean(win.log_pi),
+                    target_mean: win.mean(win.target_mean),
                     alpha: last.alpha,
                 };
                 writeln!(
-                    metrics,
+                    eval_csv,
                     "{},{},{:.3},{:.4},{:.4},{:.2},{:.1}",
                     p.env_steps,
                     p.updates,
@@ -344,7 +468,29 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                     p.mean_episode_len,
                     p.wall_s
                 )?;
-                (returns_sum, returns_n) = (0.0, 0);
+                writeln!(
+                    metrics,
+                    "{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.4},{:.4},{:.4},{:.3},{:.3},{:.5},{:.4},{:.4},{:.2},{:.1}",
+                    p.env_steps,
+                    p.updates,
+                    p.train_episodes,
+                    p.train_return,
+                    p.train_success_rate,
+                    p.train_violation_rate,
+                    p.intervention_ratio,
+                    p.grip_close_rate,
+                    p.critic_loss,
+                    p.gripper_loss,
+                    p.actor_loss,
+                    p.log_pi,
+                    p.target_mean,
+                    p.alpha,
+                    p.success_rate,
+                    p.violation_rate,
+                    p.mean_episode_len,
+                    p.wall_s
+                )?;
+                win = Window::default();
                 progress(&p);
                 curve.push(p);
             }
@@ -377,11 +523,11 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
 }
 
 /// The resolved configuration, so a run directory says how it was made.
-fn write_config(opt: &TrainOptions) -> Result<()> {
+fn write_config(opt: &TrainOptions, agent: &AgentConfig) -> Result<()> {
     let train = format!(
         "[train]\nmode = \"in-process\"\ntask = \"{}\"\nmethod = \"{}\"\nseed = {}\nsteps = {}\n\
          reward = \"{:?}\"\noperator = \"{}\"\nwarmup = {}\nutd = {}\neval_every = {}\n\
-         eval_trials = {}\nsync_every = {}\n\n[agent]\n",
+         eval_trials = {}\nsync_every = {}\nobs_norm = {}\n\n[agent]\n",
         opt.task,
         opt.method.as_str(),
         opt.seed,
@@ -396,9 +542,10 @@ fn write_config(opt: &TrainOptions) -> Result<()> {
         opt.eval_every,
         opt.eval_trials,
         opt.sync_every,
+        opt.obs_norm,
     );
     let path = opt.out.join("config.toml");
-    std::fs::write(&path, train + &opt.agent.to_toml_string()?)
+    std::fs::write(&path, train + &agent.to_toml_string()?)
         .with_context(|| format!("writing {}", path.display()))
 }
 

@@ -110,6 +110,15 @@ struct TrainArgs {
     /// Probability of a random gripper action while exploring (the agent's `gripper_epsilon`).
     #[arg(long, default_value_t = 0.1)]
     grip_epsilon: f32,
+    /// Normalise observations by their warm-up mean and standard deviation.
+    #[arg(long, default_value_t = false, action = clap::ArgAction::Set)]
+    obs_norm: bool,
+    /// Steps a random exploratory gripper action is held (the agent's `gripper_explore_hold`).
+    #[arg(long)]
+    grip_hold: Option<u32>,
+    /// Agent settings in TOML, applied last (repeatable), e.g. `--agent 'batch_size = 128'`.
+    #[arg(long = "agent", value_name = "TOML")]
+    agent_overrides: Vec<String>,
     /// Run directory (default runs/<task>-<method>-s<seed>).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -189,25 +198,41 @@ fn train(a: TrainArgs) -> Result<()> {
         eval_every: a.eval_every.max(1),
         eval_trials: a.eval_trials,
         sync_every: a.sync_every.max(1),
-        agent: agents::AgentConfig {
-            gripper_epsilon: a.grip_epsilon,
-            ..inprocess::agent_config_for(a.task, method, a.seed)?
+        obs_norm: a.obs_norm,
+        agent: {
+            let base = inprocess::agent_config_for(a.task, method, a.seed)?;
+            let mut cfg = agents::AgentConfig {
+                gripper_epsilon: a.grip_epsilon,
+                gripper_explore_hold: a.grip_hold.unwrap_or(base.gripper_explore_hold),
+                ..base
+            };
+            for o in &a.agent_overrides {
+                cfg = cfg
+                    .with_overrides(o)
+                    .with_context(|| format!("--agent {o:?}"))?;
+            }
+            cfg
         },
         out: out.clone(),
     };
     let report = inprocess::train(&opt, |p| {
         println!(
-            "steps {:>6}  updates {:>6}  train return {:>7.2}  eval success {:>5.1} %  violations {:>5.1} %  len {:>5.1}  {:>6.0} s  (critic {:.3} actor {:.3} alpha {:.4})",
+            "steps {:>6}  updates {:>6}  train return {:>7.2} succ {:>3.0} %  eval success {:>5.1} %  violations {:>5.1} %  len {:>5.1}  {:>6.0} s  (critic {:.3} actor {:.3} alpha {:.4} log_pi {:.2} Q {:.2} close {:.2} interv {:.2})",
             p.env_steps,
             p.updates,
             p.train_return,
+            100.0 * p.train_success_rate,
             100.0 * p.success_rate,
             100.0 * p.violation_rate,
             p.mean_episode_len,
             p.wall_s,
             p.critic_loss,
             p.actor_loss,
-            p.alpha
+            p.alpha,
+            p.log_pi,
+            p.target_mean,
+            p.grip_close_rate,
+            p.intervention_ratio
         );
     })?;
     println!(
