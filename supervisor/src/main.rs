@@ -98,7 +98,7 @@ struct TrainArgs {
     #[arg(long, default_value_t = 500)]
     warmup: u64,
     /// Updates per environment step.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 2)]
     utd: u32,
     #[arg(long, default_value_t = 1000)]
     eval_every: u64,
@@ -111,7 +111,7 @@ struct TrainArgs {
     #[arg(long, default_value_t = 0.1)]
     grip_epsilon: f32,
     /// Normalise observations by their warm-up mean and standard deviation.
-    #[arg(long, default_value_t = false, action = clap::ArgAction::Set)]
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     obs_norm: bool,
     /// Steps a random exploratory gripper action is held (the agent's `gripper_explore_hold`).
     #[arg(long)]

@@ -153,12 +153,22 @@ fn in_process_training_runs_labels_interventions_and_checkpoints() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let v = last_json_line(&o.stdout);
     assert_eq!(v["env_steps"], 60);
-    assert_eq!(v["updates"], 21); // one update per step from step 40 on
+    assert_eq!(v["updates"], 42); // two updates per step (--utd 2) from step 40 on
     assert!(v["intervention_ratio"].as_f64().unwrap() > 0.0, "{v}");
     assert_eq!(v["curve"].as_array().unwrap().len(), 1);
     assert!(out.join("checkpoints/latest.safetensors").is_file());
     let csv = std::fs::read_to_string(out.join("eval.csv")).unwrap();
     assert_eq!(csv.lines().count(), 2, "{csv}");
+    let metrics = std::fs::read_to_string(out.join("metrics.csv")).unwrap();
+    assert_eq!(metrics.lines().count(), 2, "{metrics}");
+    let header: Vec<&str> = metrics.lines().next().unwrap().split(',').collect();
+    let row: Vec<&str> = metrics.lines().nth(1).unwrap().split(',').collect();
+    assert_eq!(header.len(), row.len(), "{metrics}");
+    assert!(header.contains(&"target_mean") && header.contains(&"grip_close_rate"));
+    // The observation normalisation was fitted at the end of warm-up and recorded.
+    let config = std::fs::read_to_string(out.join("config.toml")).unwrap();
+    assert!(config.contains("obs_norm = true"), "{config}");
+    assert!(!config.contains("obs_scale = []"), "{config}");
     // The expert's steps went to the intervention buffer too (header + records).
     let online = std::fs::metadata(out.join("buffers/online.buf"))
         .unwrap()
