@@ -656,3 +656,116 @@ fn discrete_action_explores_epsilon_greedily_and_evaluates_greedily() {
     assert_eq!(distinct(&grips(1.0, Mode::Eval)), 1);
     assert_eq!(distinct(&grips(1.0, Mode::Explore)), 2);
 }
+
+/// The two-thread update (batch halves, summed gradients) is the serial update up to float
+/// summation order: losses, every network (targets included), Adam state and temperature.
+#[test]
+fn split_update_matches_the_serial_update() {
+    for method in [Method::Gains, Method::HilSerl, Method::Rlif] {
+        let cfg = AgentConfig {
+            batch_size: 37, // odd: unequal halves
+            ..small(method)
+        };
+        let mut serial = Agent::new(&cfg).unwrap();
+        serial.force_serial = true;
+        let mut split = Agent::new(&cfg).unwrap();
+        for step in 0..3 {
+            let b = batch(&cfg, 40 + step);
+            let s0 = serial.update(&b).unwrap();
+            let bt = split.tensors(&b).unwrap();
+            let s1 = split.update_split(&bt).unwrap();
+            let close = |x: f32, y: f32| (x - y).abs() <= 1e-5 * (1.0 + x.abs().max(y.abs()));
+            for (what, x, y) in [
+                ("critic loss", s0.critic_loss, s1.critic_loss),
+                ("gripper loss", s0.gripper_loss, s1.gripper_loss),
+                ("actor loss", s0.actor_loss, s1.actor_loss),
+                ("alpha", s0.alpha, s1.alpha),
+                ("log pi", s0.log_pi, s1.log_pi),
+            ] {
+                assert!(close(x, y), "{method:?} step {step} {what}: {x} vs {y}");
+            }
+            let nets = |a: &Agent| {
+                let n = &a.nets;
+                let mut v: Vec<&crate::nn::Mlp> = vec![&n.actor];
+                v.extend(n.critics.iter().chain(&n.critics_t));
+                v.extend(n.grip.iter().chain(n.grip_t.iter()));
+                v.into_iter()
+                    .map(|m| (m.name().to_string(), m.snapshot().unwrap().theta))
+                    .collect::<Vec<_>>()
+            };
+            for ((name, p), (_, q)) in nets(&serial).iter().zip(&nets(&split)) {
+                let worst = p
+                    .iter()
+                    .zip(q)
+                    .map(|(x, y)| (x - y).abs())
+                    .fold(0.0f32, f32::max);
+                // Adam's first steps move each weight by ~lr whatever the gradient's size,
+                // so a rounding-level gradient difference may show up at ~lr scale.
+                assert!(worst < 1e-5, "{method:?} step {step} {name}: {worst}");
+            }
+            let m0 = &serial.opt_critic.moments[0].m;
+            let m1 = &split.opt_critic.moments[0].m;
+            assert!(m0.iter().zip(m1).all(|(x, y)| close(*x, *y)));
+            assert_eq!(serial.opt_actor.t, split.opt_actor.t);
+        }
+    }
+}
+
+/// `gains bench learner --dump-dir` writes what agents/peer_check/compare.py reads.
+#[test]
+fn one_update_dump_for_the_peer_check_is_complete() {
+    let dir = tempfile::tempdir().unwrap();
+    crate::bench::dump_one_update(dir.path()).unwrap();
+    let before = std::fs::read(dir.path().join("before.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&before).unwrap();
+    for name in [
+        "actor.theta",
+        "critic0.theta",
+        "critic1_target.theta",
+        "grip_target.theta",
+        "obs",
+        "eps_next",
+        "eps",
+        "log_alpha",
+    ] {
+        assert!(st.tensor(name).is_ok(), "before.safetensors lacks {name}");
+    }
+    for f in ["after_serial.safetensors", "after_split.safetensors"] {
+        assert!(dir.path().join(f).exists(), "{f}");
+    }
+    let stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("stats.json")).unwrap())
+            .unwrap();
+    let (a, b) = (
+        &stats["serial"]["critic_loss"],
+        &stats["split"]["critic_loss"],
+    );
+    assert!(
+        (a.as_f64().unwrap() - b.as_f64().unwrap()).abs() < 1e-5,
+        "{a} vs {b}"
+    );
+}
+
+#[test]
+fn random_discrete_action_is_held_for_gripper_explore_hold_steps() {
+    let cfg = AgentConfig {
+        gripper_epsilon: 1.0,
+        gripper_explore_hold: 4,
+        ..small(Method::Gains)
+    };
+    let agent = Agent::new(&cfg).unwrap();
+    let mut p = crate::Policy::new(&cfg, agent.weights().unwrap(), 5).unwrap();
+    let obs = vec![0.1f32; cfg.obs_dim];
+    let g: Vec<u32> = (0..400)
+        .map(|_| p.act(&obs, Mode::Explore).unwrap().gripper.unwrap())
+        .collect();
+    // Every draw covers four steps: each block of four is constant, and blocks differ.
+    assert!(g.chunks(4).all(|c| c.iter().all(|&x| x == c[0])), "{g:?}");
+    let blocks: std::collections::BTreeSet<u32> = g.chunks(4).map(|c| c[0]).collect();
+    assert_eq!(blocks.len(), 2);
+    // New weights keep the hold going.
+    let mut p = crate::Policy::new(&cfg, agent.weights().unwrap(), 5).unwrap();
+    let first = p.act(&obs, Mode::Explore).unwrap().gripper;
+    p.set_weights(agent.weights().unwrap()).unwrap();
+    assert_eq!(p.act(&obs, Mode::Explore).unwrap().gripper, first);
+}
