@@ -102,7 +102,8 @@ pub struct LearnerSection {
 impl Default for LearnerSection {
     fn default() -> Self {
         Self {
-            utd: 1,
+            // Measured on Pick-Cube in-process: 2 learns faster per env step than 1.
+            utd: 2,
             warmup: 500,
             publish_every: 10,
             checkpoint_every: 500,
