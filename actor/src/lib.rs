@@ -56,6 +56,8 @@ pub struct Actor {
     pub weight_swaps: u64,
     /// Weights waiting for an episode end (`WeightSwap::Episode`).
     staged: Option<PolicyWeights>,
+    /// The policy's action for a frame, computed while teleop decides (keyed by frame id).
+    precomputed: Option<(shm_schema::StepId, [f32; MAX_ACT])>,
 }
 
 impl Actor {
@@ -80,6 +82,7 @@ impl Actor {
             intervention_steps: 0,
             weight_swaps: 0,
             staged: None,
+            precomputed: None,
         })
     }
 
@@ -115,6 +118,30 @@ impl Actor {
         t.seq = self.seq;
         self.seq += 1;
         out.push_back(t);
+    }
+
+    fn decide(&mut self, f: &Frame) -> Result<[f32; MAX_ACT]> {
+        let d = self.policy.act(f.obs(), PolicyMode::Explore)?;
+        let mut a = [0.0; MAX_ACT];
+        write_env_action(&d, &mut a, self.n_cont);
+        Ok(a)
+    }
+
+    /// Computes the policy's action for `f` ahead of [`Actor::on_frame`], so the decision
+    /// overlaps with teleop's. Same random stream and result as deciding in `on_frame`.
+    pub fn precompute(&mut self, f: &Frame) -> Result<()> {
+        let known = |id: Option<shm_schema::StepId>| id.is_some_and(|i| i.same_step(&f.id));
+        if f.has(frame::DONE)
+            || known(self.last.map(|l| l.id))
+            || known(self.precomputed.map(|p| p.0))
+            // Staged weights swap in at this frame, before its decision.
+            || (f.has(frame::FIRST) && self.staged.is_some())
+        {
+            return Ok(());
+        }
+        let a = self.decide(f)?;
+        self.precomputed = Some((f.id, a));
+        Ok(())
     }
 
     /// Handles one new frame with the operator's state for it; returns the action message
@@ -204,8 +231,10 @@ impl Actor {
         if f.has(frame::DONE) {
             m.source = Source::None as u32;
         } else {
-            let d = self.policy.act(f.obs(), PolicyMode::Explore)?;
-            write_env_action(&d, &mut m.policy, self.n_cont);
+            m.policy = match self.precomputed.take() {
+                Some((id, a)) if id.same_step(&f.id) => a,
+                _ => self.decide(f)?,
+            };
             match iv.filter(|i| i.active != 0 && i.id.same_step(&f.id)) {
                 Some(i) => {
                     m.intervention = i.action;
@@ -319,6 +348,9 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
                 && lag > 0
                 && actor.transitions_made() > warmup
                 && utd * (actor.transitions_made() - warmup) > learner_updates + lag;
+            if !repeat && !behind {
+                actor.precompute(&f)?;
+            }
             if (repeat || !lockstep || iv_ready) && !behind {
                 let swaps = actor.weight_swaps;
                 let m = actor.on_frame(&f, iv.as_ref(), &mut outbox)?;

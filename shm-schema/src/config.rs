@@ -164,6 +164,9 @@ pub struct SupervisorSection {
     pub backoff_ms: u64,
     /// Evaluation trials after training (0 = none).
     pub eval_trials: u32,
+    /// Niceness of the learner process (0..=19): the control path then preempts it on a
+    /// shared core instead of waiting for its time slice.
+    pub learner_nice: i32,
 }
 
 impl Default for SupervisorSection {
@@ -173,6 +176,7 @@ impl Default for SupervisorSection {
             restart_window_s: 60,
             backoff_ms: 200,
             eval_trials: 100,
+            learner_nice: 10,
         }
     }
 }

@@ -134,7 +134,7 @@ pub struct Supervise {
     pub on_tick: Option<Box<TickFn>>,
 }
 
-fn spawn(bin_dir: &Path, run_dir: &Path, role: Role) -> Result<Child> {
+fn spawn(bin_dir: &Path, run_dir: &Path, role: Role, nice: i32) -> Result<Child> {
     let bin = role_binary(bin_dir, role)?;
     let logs = run_dir.join("logs");
     std::fs::create_dir_all(&logs)?;
@@ -152,8 +152,12 @@ fn spawn(bin_dir: &Path, run_dir: &Path, role: Role) -> Result<Child> {
     // SAFETY: prctl is async-signal-safe and touches only the forked child.
     unsafe {
         use std::os::unix::process::CommandExt;
-        cmd.pre_exec(|| {
+        cmd.pre_exec(move || {
             libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+            if nice != 0 {
+                // The control path wakes up ahead of a busy learner on a shared core.
+                libc::setpriority(libc::PRIO_PROCESS, 0, nice);
+            }
             Ok(())
         });
     }
@@ -236,7 +240,12 @@ pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
                 && let Some(at) = p.next_start
                 && Instant::now() >= at
             {
-                p.child = Some(spawn(&s.bin_dir, &s.run_dir, p.role)?);
+                let nice = if p.role == Role::Learner {
+                    s.cfg.supervisor.learner_nice
+                } else {
+                    0
+                };
+                p.child = Some(spawn(&s.bin_dir, &s.run_dir, p.role, nice)?);
                 p.starts += 1;
                 p.next_start = None;
             }
