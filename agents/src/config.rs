@@ -181,8 +181,8 @@ pub struct AgentConfig {
     pub gripper_epsilon: f32,
     /// Steps a random discrete action, once drawn, is kept (1 = plain epsilon-greedy). A
     /// gripper opened or closed for one 0.1 s step barely moves, so a single random step
-    /// never shows the critic what a grasp is worth. Not in the paper's table; the gripper
-    /// takes ~3 steps to close on a cube.
+    /// may never show the critic what a grasp is worth (the gripper takes ~3 steps to close).
+    /// Not in the paper's table. Default 1: holding 5 steps was not better on Pick-Cube.
     pub gripper_explore_hold: u32,
     /// Observation normalisation `(obs - obs_shift) * obs_scale`, applied by the learner and
     /// the policy alike; empty = raw observations. The in-process trainer fits it to the
@@ -223,7 +223,7 @@ impl Default for AgentConfig {
             target_entropy: None,
             gripper_change_penalty: 0.05,
             gripper_epsilon: 0.1,
-            gripper_explore_hold: 5,
+            gripper_explore_hold: 1,
             obs_shift: Vec::new(),
             obs_scale: Vec::new(),
             online_capacity: 1_000_000,
