@@ -95,9 +95,29 @@ impl Actor {
     }
 
     /// New weights: swapped in now, or staged until the episode ends.
-    pub fn offer_weights(&mut self, flat: &[f32], swap: WeightSwap) -> Result<()> {
+    /// `blob` = normalisation (`obs_dim` shifts, `obs_dim` scales), then the flat weights
+    /// (see `learner::weights_blob`).
+    pub fn offer_weights(&mut self, blob: &[f32], swap: WeightSwap) -> Result<()> {
+        let n = self.cfg.obs_dim;
+        if blob.len() < 2 * n {
+            anyhow::bail!("weights blob of {} floats is too short", blob.len());
+        }
+        let (shift, scale) = blob[..2 * n].split_at(n);
+        let identity = shift.iter().all(|&x| x == 0.0) && scale.iter().all(|&x| x == 1.0);
+        let (want_shift, want_scale) = if identity {
+            (Vec::new(), Vec::new())
+        } else {
+            (shift.to_vec(), scale.to_vec())
+        };
+        let renormed = want_shift != self.cfg.obs_shift || want_scale != self.cfg.obs_scale;
+        if renormed {
+            // The learner fitted its normalisation: policies from now on use it.
+            self.cfg.obs_shift = want_shift;
+            self.cfg.obs_scale = want_scale;
+        }
+        let flat = &blob[2 * n..];
         let w = PolicyWeights::from_flat(&self.cfg, flat)?;
-        if w.version <= self.policy.version() && self.weight_swaps > 0 {
+        if !renormed && w.version <= self.policy.version() && self.weight_swaps > 0 {
             return Ok(());
         }
         match swap {

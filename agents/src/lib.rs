@@ -31,6 +31,7 @@ pub mod config;
 pub mod gains;
 pub mod learner;
 pub mod nn;
+pub mod obsnorm;
 pub mod ops;
 mod pair;
 pub mod simd;

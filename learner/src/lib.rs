@@ -16,6 +16,44 @@ use shm_schema::{Channel, Role, TransitionMsg, now_ns};
 /// Updates done between two drains of the transition queue.
 const UPDATES_PER_DRAIN: u64 = 4;
 
+/// The weights blob: the observation normalisation (`obs_dim` shifts, then `obs_dim`
+/// scales; identity before it is fitted), then `PolicyWeights::to_flat`.
+pub fn weights_blob(learner: &Learner) -> Result<Vec<f32>> {
+    let cfg = learner.agent.config();
+    let n = cfg.obs_dim;
+    let mut v = Vec::with_capacity(2 * n + 1024);
+    if cfg.obs_scale.is_empty() {
+        v.extend(std::iter::repeat_n(0.0, n));
+        v.extend(std::iter::repeat_n(1.0, n));
+    } else {
+        v.extend_from_slice(&cfg.obs_shift);
+        v.extend_from_slice(&cfg.obs_scale);
+    }
+    v.extend(learner.agent.weights()?.to_flat());
+    Ok(v)
+}
+
+/// Writes the fitted normalisation into `[agent]` of the run's config.toml (atomically), so
+/// restarted processes and `gains eval` use it too.
+fn persist_normalisation(ctx: &RoleCtx, learner: &Learner) -> Result<()> {
+    let path = ctx.run_dir.join("config.toml");
+    let mut cfg = shm_schema::config::RunConfig::load(&path)?;
+    let a = learner.agent.config();
+    let list = |v: &[f32]| {
+        toml::Value::Array(
+            v.iter()
+                .map(|&x| toml::Value::Float(f64::from(x)))
+                .collect(),
+        )
+    };
+    cfg.agent.insert("obs_shift".into(), list(&a.obs_shift));
+    cfg.agent.insert("obs_scale".into(), list(&a.obs_scale));
+    let tmp = path.with_extension("toml.tmp");
+    std::fs::write(&tmp, cfg.to_toml())?;
+    std::fs::rename(&tmp, &path)?;
+    Ok(())
+}
+
 /// Updates need one batch stored, whatever `learner.warmup` says (the actor paces on the same
 /// number, so a smaller warm-up must not make it wait for updates that cannot come).
 pub fn effective_warmup(warmup: u64, batch_size: usize) -> u64 {
@@ -57,7 +95,7 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     }
 
     let publish = |learner: &Learner| -> Result<()> {
-        let flat = learner.agent.weights()?.to_flat();
+        let flat = weights_blob(learner)?;
         let mut s = weights
             .loan_slice_uninit(flat.len())
             .map_err(|e| anyhow::anyhow!("loaning the weights blob: {e:?}"))?;
@@ -77,6 +115,9 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     };
     publish(&learner)?;
 
+    // Fitted once per run: a restarted learner finds it in config.toml already.
+    let mut fitting = lc.obs_norm && cfg.obs_scale.is_empty();
+    let mut stats = agents::obsnorm::ObsStats::default();
     let mut received = 0u64;
     let mut gaps = 0u64;
     let mut next_seq: Option<u64> = None;
@@ -105,6 +146,20 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
                 flags: t.flags,
             })?;
             received += 1;
+            if fitting {
+                stats.add(&t.obs[..od]);
+            }
+        }
+        if fitting && stats.count() >= warmup {
+            let (shift, scale) = stats.shift_scale();
+            learner.agent.set_obs_normalization(shift, scale)?;
+            persist_normalisation(ctx, &learner)?;
+            fitting = false;
+            tracing::info!(
+                transitions = stats.count(),
+                "observation normalisation fitted"
+            );
+            publish(&learner)?;
         }
         let c = learner.agent.counters();
         let stored = c.env_steps.max(learner.buffers.online.len() as u64);

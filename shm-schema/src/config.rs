@@ -97,6 +97,9 @@ pub struct LearnerSection {
     pub publish_every: u64,
     /// Write a checkpoint every this many updates (and at shutdown).
     pub checkpoint_every: u64,
+    /// Fit the observation normalisation to the warm-up transitions (then written into
+    /// `[agent]` of the run's config.toml and sent with the weights).
+    pub obs_norm: bool,
 }
 
 impl Default for LearnerSection {
@@ -107,6 +110,7 @@ impl Default for LearnerSection {
             warmup: 500,
             publish_every: 10,
             checkpoint_every: 500,
+            obs_norm: true,
         }
     }
 }
