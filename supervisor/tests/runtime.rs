@@ -138,11 +138,13 @@ fn five_processes_train_pick_cube_and_every_transition_arrives() {
     }
     assert!(dir.join("checkpoints/latest.safetensors").exists());
     assert!(dir.join("metrics.csv").exists());
+    // The learner fitted the observation normalisation and wrote it for restarts and eval.
+    let rc = RunConfig::load(&dir.join("config.toml")).unwrap();
+    let scale = rc.agent["obs_scale"].as_array().unwrap();
+    assert_eq!(scale.len(), 29, "Pick-Cube's observation");
+    assert!(scale.iter().all(|x| x.as_float().unwrap() > 0.0));
     // A clean stop leaves no service of the run behind.
-    let prefix = RunConfig::load(&dir.join("config.toml"))
-        .unwrap()
-        .run
-        .prefix;
+    let prefix = rc.run.prefix;
     assert!(shm_schema::services_of(&prefix).unwrap().is_empty());
     assert!(
         shm_schema::nodes_of(&prefix).unwrap().is_empty(),
