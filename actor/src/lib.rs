@@ -116,6 +116,17 @@ impl Actor {
             self.cfg.obs_scale = want_scale;
         }
         let flat = &blob[2 * n..];
+        if !renormed && swap == WeightSwap::Step && self.weight_swaps > 0 {
+            // The common case: same shapes and normalisation, copy in place.
+            let v = flat.get(..2).map_or(0, |h| {
+                h[0].to_bits() as u64 | ((h[1].to_bits() as u64) << 32)
+            });
+            if v > self.policy.version() {
+                self.policy.load_flat(flat)?;
+                self.weight_swaps += 1;
+            }
+            return Ok(());
+        }
         let w = PolicyWeights::from_flat(&self.cfg, flat)?;
         if !renormed && w.version <= self.policy.version() && self.weight_swaps > 0 {
             return Ok(());

@@ -1243,6 +1243,46 @@ impl Policy {
 
     /// Takes newer weights of the same shapes, keeping the RNG and any held exploratory
     /// discrete action (an actor swapping weights mid-episode).
+    /// Copies a blob in [`PolicyWeights::to_flat`]'s layout into this policy's weights in
+    /// place: no allocation, so an actor swaps versions at a step boundary for the cost of
+    /// one copy. The networks must have this policy's shapes.
+    pub fn load_flat(&mut self, v: &[f32]) -> Result<(), Error> {
+        let bad = |m: &str| Error::Input(format!("policy weights: {m}"));
+        if v.len() < 5 {
+            return Err(bad("too short"));
+        }
+        let version = v[0].to_bits() as u64 | ((v[1].to_bits() as u64) << 32);
+        let (m, has_grip, has_bc) = (
+            v[2].to_bits() as usize,
+            v[3].to_bits() == 1,
+            v[4].to_bits() == 1,
+        );
+        if m != self.w.critics.len()
+            || has_grip != self.w.grip.is_some()
+            || has_bc != self.w.bc.is_some()
+        {
+            return Err(bad("other networks than this policy's"));
+        }
+        let w = &mut self.w;
+        let mut parts: Vec<&mut Vec<f32>> = Vec::with_capacity(m + 3);
+        parts.push(&mut w.actor.theta);
+        parts.extend(w.critics.iter_mut().map(|c| &mut c.theta));
+        parts.extend(w.grip.iter_mut().map(|g| &mut g.theta));
+        parts.extend(w.bc.iter_mut().map(|b| &mut b.theta));
+        let total: usize = 5 + parts.iter().map(|p| p.len()).sum::<usize>();
+        if v.len() != total {
+            return Err(bad("length does not match this policy's shapes"));
+        }
+        let mut at = 5;
+        for p in parts {
+            let n = p.len();
+            p.copy_from_slice(&v[at..at + n]);
+            at += n;
+        }
+        w.version = version;
+        Ok(())
+    }
+
     pub fn set_weights(&mut self, w: PolicyWeights) -> Result<(), Error> {
         let same = w.actor.dims == self.w.actor.dims
             && w.critics.len() == self.w.critics.len()

@@ -769,3 +769,29 @@ fn random_discrete_action_is_held_for_gripper_explore_hold_steps() {
     p.set_weights(agent.weights().unwrap()).unwrap();
     assert_eq!(p.act(&obs, Mode::Explore).unwrap().gripper, first);
 }
+
+#[test]
+fn load_flat_swaps_weights_in_place_like_a_new_policy() {
+    let cfg = small(Method::Gains);
+    let a = Agent::new(&cfg).unwrap();
+    let b = Agent::new(&AgentConfig {
+        seed: cfg.seed + 1,
+        ..cfg.clone()
+    })
+    .unwrap();
+    let obs = vec![0.3f32; cfg.obs_dim];
+    let mut p = crate::Policy::new(&cfg, a.weights().unwrap(), 1).unwrap();
+    let before = p.act(&obs, Mode::Eval).unwrap();
+    let wb = b.weights().unwrap();
+    p.load_flat(&wb.to_flat()).unwrap();
+    let fresh = crate::Policy::new(&cfg, wb, 1)
+        .unwrap()
+        .act(&obs, Mode::Eval);
+    let after = p.act(&obs, Mode::Eval).unwrap();
+    assert_eq!(after, fresh.unwrap());
+    assert_ne!(after, before);
+    // A blob of other shapes is refused and changes nothing.
+    let err = p.load_flat(&a.weights().unwrap().to_flat()[..100]);
+    assert!(err.is_err());
+    assert_eq!(p.act(&obs, Mode::Eval).unwrap(), after);
+}
