@@ -381,3 +381,59 @@ fn realtime_watchdog_holds_within_two_periods_of_a_stalled_actor() {
     let events = std::fs::read_to_string(dir.join("events.csv")).unwrap_or_default();
     assert!(events.contains("missed_deadline"), "{events}");
 }
+
+#[test]
+fn status_shows_every_process_of_a_live_run() {
+    let dir = run_dir("status");
+    let cfg = write_config(&dir, "");
+    let mut child = gains()
+        .args([
+            "train",
+            "--steps",
+            "100000",
+            "--eval-trials",
+            "0",
+            "--quiet",
+        ])
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&dir)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let rc = wait_config(&dir, &mut child);
+    {
+        let bus = Bus::<ipc::Service>::new(&rc.run.prefix, "test-status").unwrap();
+        let sub = bus.subscriber::<Heartbeat>(Channel::Heartbeat).unwrap();
+        let mut beats = [None; 5];
+        wait_beats(&bus, &sub, &mut beats, &mut child, "all five", |b| {
+            Role::ALL.iter().all(|r| b[*r as usize].is_some()) && counter(b, Role::Actor, 0) > 20
+        });
+    }
+    let out = gains()
+        .args(["status", "--listen", "0.5", "--run"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    // SAFETY: SIGINT to our own child.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    assert!(child.wait().unwrap().success());
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    for r in Role::ALL {
+        let line = text
+            .lines()
+            .find(|l| l.trim_start().starts_with(r.name()))
+            .unwrap_or_else(|| panic!("no line for {}: {text}", r.name()));
+        assert!(line.contains(" pid "), "{line}");
+        assert!(!line.contains("no heartbeat"), "{line}");
+    }
+    assert!(text.contains("weights_version="), "{text}");
+    assert!(text.contains("seq_gaps="), "{text}");
+}
