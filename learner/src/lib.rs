@@ -54,6 +54,21 @@ fn persist_normalisation(ctx: &RoleCtx, learner: &Learner) -> Result<()> {
     Ok(())
 }
 
+/// Stores one received transition in the buffers.
+fn store(learner: &mut Learner, t: &TransitionMsg) -> Result<()> {
+    let od = t.obs_dim as usize;
+    learner.observe(&Transition {
+        obs: &t.obs[..od],
+        action: &t.action[..t.act_dim as usize],
+        gripper: t.gripper,
+        reward: t.reward,
+        done: t.done != 0,
+        next_obs: &t.next_obs[..od],
+        flags: t.flags,
+    })?;
+    Ok(())
+}
+
 /// Updates need one batch stored, whatever `learner.warmup` says (the actor paces on the same
 /// number, so a smaller warm-up must not make it wait for updates that cannot come).
 pub fn effective_warmup(warmup: u64, batch_size: usize) -> u64 {
@@ -134,20 +149,10 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
                 gaps += t.seq - n;
             }
             next_seq = Some(t.seq + 1);
-            let od = t.obs_dim as usize;
-            let ad = t.act_dim as usize;
-            learner.observe(&Transition {
-                obs: &t.obs[..od],
-                action: &t.action[..ad],
-                gripper: t.gripper,
-                reward: t.reward,
-                done: t.done != 0,
-                next_obs: &t.next_obs[..od],
-                flags: t.flags,
-            })?;
+            store(&mut learner, &t)?;
             received += 1;
             if fitting {
-                stats.add(&t.obs[..od]);
+                stats.add(&t.obs[..t.obs_dim as usize]);
             }
         }
         if fitting && stats.count() >= warmup {
@@ -219,16 +224,7 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     }
     // Stopping: take what is still queued, then make the newest state durable.
     while let Some(t) = inbox.receive()? {
-        let od = t.obs_dim as usize;
-        learner.observe(&Transition {
-            obs: &t.obs[..od],
-            action: &t.action[..t.act_dim as usize],
-            gripper: t.gripper,
-            reward: t.reward,
-            done: t.done != 0,
-            next_obs: &t.next_obs[..od],
-            flags: t.flags,
-        })?;
+        store(&mut learner, &t)?;
         received += 1;
     }
     learner.checkpoint()?;
