@@ -40,6 +40,28 @@ fn write_config(dir: &Path, extra: &str) -> PathBuf {
     p
 }
 
+/// A `gains train` that runs until stopped (far more steps than a test waits for).
+fn spawn_long_run(dir: &Path, cfg: &Path, extra: &[&str]) -> Child {
+    gains()
+        .args([
+            "train",
+            "--steps",
+            "100000",
+            "--eval-trials",
+            "0",
+            "--quiet",
+        ])
+        .args(extra)
+        .arg("--config")
+        .arg(cfg)
+        .arg("--out")
+        .arg(dir)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
 /// Waits (bounded by a generous limit, not a timing claim) for the supervisor to write the
 /// run's config, and returns it.
 fn wait_config(dir: &Path, child: &mut Child) -> RunConfig {
@@ -238,23 +260,7 @@ fn every_killed_process_is_restarted_and_the_run_finishes() {
 fn a_killed_run_is_cleaned_up_by_the_next_one() {
     let dir = run_dir("crash");
     let cfg = write_config(&dir, "");
-    let mut child = gains()
-        .args([
-            "train",
-            "--steps",
-            "100000",
-            "--eval-trials",
-            "0",
-            "--quiet",
-        ])
-        .arg("--config")
-        .arg(&cfg)
-        .arg("--out")
-        .arg(&dir)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = spawn_long_run(&dir, &cfg, &[]);
     let rc = wait_config(&dir, &mut child);
     {
         let bus = Bus::<ipc::Service>::new(&rc.run.prefix, "test-crash").unwrap();
@@ -312,24 +318,7 @@ fn a_killed_run_is_cleaned_up_by_the_next_one() {
 fn realtime_watchdog_holds_within_two_periods_of_a_stalled_actor() {
     let dir = run_dir("stall");
     let cfg = write_config(&dir, "");
-    let mut child = gains()
-        .args([
-            "train",
-            "--steps",
-            "100000",
-            "--eval-trials",
-            "0",
-            "--quiet",
-        ])
-        .args(["--mode", "realtime", "--operator", "none"])
-        .arg("--config")
-        .arg(&cfg)
-        .arg("--out")
-        .arg(&dir)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = spawn_long_run(&dir, &cfg, &["--mode", "realtime", "--operator", "none"]);
     let rc = wait_config(&dir, &mut child);
     let bus = Bus::<ipc::Service>::new(&rc.run.prefix, "test-stall").unwrap();
     let sub = bus.subscriber::<Heartbeat>(Channel::Heartbeat).unwrap();
@@ -386,23 +375,7 @@ fn realtime_watchdog_holds_within_two_periods_of_a_stalled_actor() {
 fn status_shows_every_process_of_a_live_run() {
     let dir = run_dir("status");
     let cfg = write_config(&dir, "");
-    let mut child = gains()
-        .args([
-            "train",
-            "--steps",
-            "100000",
-            "--eval-trials",
-            "0",
-            "--quiet",
-        ])
-        .arg("--config")
-        .arg(&cfg)
-        .arg("--out")
-        .arg(&dir)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = spawn_long_run(&dir, &cfg, &[]);
     let rc = wait_config(&dir, &mut child);
     {
         let bus = Bus::<ipc::Service>::new(&rc.run.prefix, "test-status").unwrap();
