@@ -48,6 +48,11 @@ pub struct RunSection {
     /// version's publish → swap latency into `<run>/latency_weights.bin` (little-endian u64
     /// nanoseconds, preallocated, written at stop).
     pub record_latency: bool,
+    /// Episode length override (steps; 0 = the task's). Long episodes are for people
+    /// practising with a device and for tests of the devices.
+    pub episode_len: u32,
+    /// N_interv override (segments per episode; 0 = the task's).
+    pub n_interv: u32,
 }
 
 impl Default for RunSection {
@@ -63,6 +68,8 @@ impl Default for RunSection {
             reward: "sparse".into(),
             disturb: false,
             record_latency: false,
+            episode_len: 0,
+            n_interv: 0,
         }
     }
 }
@@ -118,12 +125,39 @@ impl Default for LearnerSection {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TeleopSection {
-    /// rule | none (human devices and simulated operators come with their own presets).
+    /// Who decides when to intervene: rule | none | sim-ideal | sim-consistent |
+    /// sim-inconsistent | keyboard | gamepad.
     pub operator: String,
     /// Rule: steps without a new best progress before the expert takes over.
     pub patience: u32,
     /// Rule: steps the expert keeps control.
     pub hold: u32,
+    /// What the intervention does: `expert` (the task's expert, the HIL-RM protocol) or
+    /// `device` (the device's own end-effector deltas, as on a real robot).
+    pub action_source: String,
+    /// Gamepad: `hold` (intervene while the button is held) or `toggle`.
+    pub gamepad_mode: String,
+    /// Gamepad / keyboard deltas: fraction of the full action per step at full deflection.
+    pub device_gain: f32,
+    /// Gamepad stick dead zone (fraction of full deflection).
+    pub deadzone: f32,
+    /// Simulated operators: parameters that replace the preset's (unset = the preset's).
+    pub sim: SimOperatorOverrides,
+}
+
+/// Optional overrides of a simulated operator preset (see `teleop::operator`).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimOperatorOverrides {
+    pub stall_steps: Option<u32>,
+    pub delay_median_s: Option<f64>,
+    pub delay_sigma: Option<f64>,
+    pub delay_judge_s: Option<f64>,
+    pub lapse_p: Option<f64>,
+    pub lapse_min_s: Option<f64>,
+    pub lapse_max_s: Option<f64>,
+    pub min_hold: Option<u32>,
+    pub max_hold: Option<u32>,
 }
 
 impl Default for TeleopSection {
@@ -132,6 +166,11 @@ impl Default for TeleopSection {
             operator: "rule".into(),
             patience: 5,
             hold: 10,
+            action_source: "expert".into(),
+            gamepad_mode: "hold".into(),
+            device_gain: 1.0,
+            deadzone: 0.15,
+            sim: SimOperatorOverrides::default(),
         }
     }
 }

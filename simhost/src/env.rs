@@ -40,6 +40,10 @@ pub struct EnvConfig {
     pub enforce_safety: bool,
     /// Gaussian noise standard deviation of action-corruption disturbances.
     pub noise_std: f32,
+    /// Replace the task's episode length (steps).
+    pub episode_len: Option<u32>,
+    /// Replace the task's N_interv (segments per episode).
+    pub n_interv: Option<u32>,
 }
 
 impl EnvConfig {
@@ -51,6 +55,8 @@ impl EnvConfig {
             disturb: false,
             enforce_safety: true,
             noise_std: 0.6,
+            episode_len: None,
+            n_interv: None,
         }
     }
 }
@@ -138,7 +144,13 @@ pub fn episode_seed(seed: u64, episode: u64) -> u64 {
 impl Env {
     pub fn new(cfg: EnvConfig) -> Result<Self, SimError> {
         let (sim, task) = task::build(cfg.task)?;
-        let spec = *task.spec();
+        let mut spec = *task.spec();
+        if let Some(len) = cfg.episode_len {
+            spec.episode_len = len.max(1);
+        }
+        if let Some(n) = cfg.n_interv {
+            spec.n_interv = n;
+        }
         Ok(Self {
             sim,
             task,

@@ -31,6 +31,9 @@ enum Cmd {
     Eval(EvalArgs),
     /// A live run's processes, rates, drop counters and weight versions.
     Status(StatusArgs),
+    /// Fig. 1 on a simulated operator: replay failure episodes five times each and print
+    /// how far repeated interventions differ (frames at 30 fps).
+    OperatorStats(OperatorStatsArgs),
     /// Benchmarks that print figures (`--json`: one JSON value as the last line).
     #[command(subcommand)]
     Bench(Bench),
@@ -46,6 +49,28 @@ struct EvalArgs {
     seed: u64,
     #[arg(long)]
     disturb: bool,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct OperatorStatsArgs {
+    /// sim-ideal | sim-consistent | sim-inconsistent
+    #[arg(long, default_value = "sim-inconsistent")]
+    preset: String,
+    #[arg(long, default_value = "pick-cube")]
+    task: TaskId,
+    /// Failure episodes ("videos") to record.
+    #[arg(long, default_value_t = 100)]
+    episodes: u32,
+    /// Viewings of each.
+    #[arg(long, default_value_t = 5)]
+    repeats: u32,
+    /// Steps per failure episode (the failure goes on, as in a video).
+    #[arg(long, default_value_t = 200)]
+    horizon: u32,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
     #[arg(long)]
     json: bool,
 }
@@ -100,6 +125,25 @@ enum OperatorArg {
     None,
     /// The expert takes over after `--patience` steps without progress, for `--hold` steps.
     Rule,
+    /// A simulated person who reacts at once (teleop::operator).
+    SimIdeal,
+    /// A simulated person with Fig. 1's first operator's timing spread.
+    SimConsistent,
+    /// A simulated person with Fig. 1's second operator's timing spread.
+    SimInconsistent,
+    /// A person at the keyboard of this terminal (real-time mode).
+    Keyboard,
+    /// A person with a gamepad (real-time mode).
+    Gamepad,
+}
+
+impl OperatorArg {
+    fn name(self) -> String {
+        self.to_possible_value()
+            .expect("no skipped variants")
+            .get_name()
+            .to_string()
+    }
 }
 
 #[derive(Clone, Copy, ValueEnum, PartialEq)]
@@ -258,6 +302,51 @@ struct BenchSimArgs {
     json: bool,
 }
 
+fn operator_stats(a: OperatorStatsArgs) -> Result<()> {
+    use teleop::{operator::Preset, stats};
+    let preset: Preset = a.preset.parse()?;
+    anyhow::ensure!(
+        a.episodes > 0 && a.repeats >= 2,
+        "need at least one episode and two repeats"
+    );
+    let videos = stats::record_failures(a.task, a.episodes, a.horizon.max(10), a.seed)?;
+    let s = stats::measure(
+        preset.name(),
+        preset.params(),
+        a.task,
+        &videos,
+        a.repeats,
+        a.seed ^ 0x5eed,
+    )?;
+    println!(
+        "operator-stats: {} on {}, {} failure episodes x {} viewings, {} pairs of marks",
+        s.preset, s.task, s.episodes, s.repeats, s.pairs
+    );
+    println!(
+        "  repeated interventions differing by > 10 frames: {:.1} %  (paper: > 50 % for both operators)",
+        100.0 * s.gt10
+    );
+    println!(
+        "  by 20-50 frames: {:.1} %  (paper, second operator: 39 %)",
+        100.0 * s.b20_50
+    );
+    println!(
+        "  by > 100 frames: {:.1} %  (paper, second operator: 13 %)",
+        100.0 * s.gt100
+    );
+    println!(
+        "  viewings without an intervention: {:.1} %; mean spread per episode {:.1} frames; \
+         first cues stall/imminent/deviation {:?}",
+        100.0 * s.missed,
+        s.mean_spread_frames,
+        s.cues
+    );
+    if a.json {
+        println!("{}", serde_json::to_string(&s)?);
+    }
+    Ok(())
+}
+
 fn main() -> Result<()> {
     // SAFETY: first statement of main, no other threads yet.
     unsafe { agents::prepare_process() };
@@ -267,6 +356,7 @@ fn main() -> Result<()> {
         Cmd::Train(a) => train(a),
         Cmd::Eval(a) => eval(a),
         Cmd::Status(a) => status(a),
+        Cmd::OperatorStats(a) => operator_stats(a),
         Cmd::Bench(Bench::Sim(a)) => bench_sim(a),
         Cmd::Bench(Bench::Learner(a)) => bench_learner(a),
         Cmd::Bench(Bench::Loop(a)) => bench_runtime(a, bench_runtime::bench_loop),
@@ -321,10 +411,7 @@ fn resolve_config(a: &TrainArgs) -> Result<(shm_schema::config::RunConfig, PathB
         };
     }
     if let Some(o) = a.operator {
-        cfg.teleop.operator = match o {
-            OperatorArg::None => "none".into(),
-            OperatorArg::Rule => "rule".into(),
-        };
+        cfg.teleop.operator = o.name();
     }
     if let Some(p) = a.patience {
         cfg.teleop.patience = p;
@@ -492,6 +579,16 @@ fn train_in_process(a: TrainArgs) -> Result<()> {
         .out
         .clone()
         .unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}-s{}", task, method.as_str(), seed)));
+    if let Some(o) = a
+        .operator
+        .filter(|o| !matches!(o, OperatorArg::Rule | OperatorArg::None))
+    {
+        anyhow::bail!(
+            "--in-process supports --operator rule | none; {} runs in the multi-process \
+             runtime (drop --in-process)",
+            o.name()
+        );
+    }
     let opt = inprocess::TrainOptions {
         task,
         method,

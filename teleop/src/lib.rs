@@ -1,24 +1,64 @@
 //! The teleop role: publishes the intervention state for every frame. In HIL-RM an operator
-//! decides *when* to intervene and the task's built-in expert provides *what* to do.
+//! decides *when* to intervene and the task's built-in expert provides *what* to do (or, as
+//! on a real robot, the device's own end-effector deltas).
 //!
-//! The operator here is the simple rule "the expert takes over when there is no progress":
-//! no new best dense reward for `patience` steps starts a segment of `hold` expert steps.
-//! The segment limit N_interv is the watchdog's to enforce: a refused segment shows up as a
-//! frame whose applied source is not the intervention, and the operator lets go.
+//! Operators: the simple rule "the expert takes over when there is no progress", simulated
+//! people ([`operator`]: a trigger, a reaction delay drawn per event and a release rule),
+//! the keyboard and the gamepad. The segment limit N_interv is the watchdog's to enforce: a
+//! refused segment shows up as a frame whose applied source is not the intervention, and
+//! the operator lets go.
 
+pub mod operator;
+pub mod stats;
+
+use std::io::Write;
 use std::time::Duration;
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use iceoryx2::prelude::*;
 use shm_schema::process::{HeartbeatSender, RoleCtx};
-use shm_schema::{Channel, Frame, Intervention, MAX_ACT, Role, Source, frame};
+use shm_schema::{Channel, Event, EventKind, Frame, Intervention, MAX_ACT, Role, Source, frame};
 use simhost::TaskId;
 use simhost::task::Task;
 
+/// What an operator's screen shows (devices draw it; simulated operators ignore it).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Status {
+    pub episode: u64,
+    pub step: u32,
+    pub episode_len: u32,
+    /// Source applied at the newest frame (a `Source` code).
+    pub in_control: u32,
+    /// The operator wants control but the watchdog refused the segment.
+    pub refused: bool,
+    pub segments: u32,
+    pub n_interv: u32,
+    /// The newest safety-relevant event from the watchdog: (kind, reason, step).
+    pub last_event: Option<(u32, u32, u32)>,
+    pub e_stopped: bool,
+}
+
 /// When an operator takes over and hands back.
 pub trait Operator: Send {
-    /// Called once per new frame; true while the operator is in control.
-    fn decide(&mut self, frame: &Frame) -> bool;
+    /// Called once per new frame with the expert's action at this state; true while the
+    /// operator is in control.
+    fn decide(&mut self, frame: &Frame, expert: &[f32]) -> bool;
+    /// Requests (bits of `shm_schema::intervention`) raised since the last call.
+    fn requests(&mut self) -> u32 {
+        0
+    }
+    /// The device's own action for `frame` (end-effector deltas, gripper) written into
+    /// `out`; false when the device has none (the expert's is used).
+    fn device_action(&mut self, _frame: &Frame, _out: &mut [f32]) -> bool {
+        false
+    }
+    /// The state to show the person (called after every frame and every event).
+    fn show(&mut self, _status: &Status) {}
+    /// True when the loop must come back soon without a frame (a device whose keys must be
+    /// read while the plant waits).
+    fn interactive(&self) -> bool {
+        false
+    }
 }
 
 /// "Expert takes over when no progress" (the in-process trainer's rule).
@@ -46,7 +86,7 @@ impl NoProgressRule {
 }
 
 impl Operator for NoProgressRule {
-    fn decide(&mut self, f: &Frame) -> bool {
+    fn decide(&mut self, f: &Frame, _expert: &[f32]) -> bool {
         if f.has(frame::FIRST) {
             self.best = f32::MIN;
             self.since_best = 0;
@@ -86,27 +126,79 @@ impl Operator for NoProgressRule {
 pub struct NoOperator;
 
 impl Operator for NoOperator {
-    fn decide(&mut self, _f: &Frame) -> bool {
+    fn decide(&mut self, _f: &Frame, _expert: &[f32]) -> bool {
         false
     }
 }
 
+/// Builds the configured operator. Device operators (keyboard, gamepad) come from their
+/// modules; simulated ones from their presets, seeded by the run's seed.
 pub fn operator_from_config(ctx: &RoleCtx) -> Result<Box<dyn Operator>> {
     let t = &ctx.cfg.teleop;
     Ok(match t.operator.as_str() {
         "rule" => Box::new(NoProgressRule::new(t.patience, t.hold)),
         "none" => Box::new(NoOperator),
-        other => bail!("unknown operator {other:?} (rule | none)"),
+        name if name.starts_with("sim-") => {
+            let task: TaskId = ctx.cfg.run.task.parse().map_err(anyhow::Error::msg)?;
+            let preset: operator::Preset = name.parse()?;
+            let params = preset.params().with_overrides(&t.sim);
+            Box::new(operator::SimOperator::new(
+                params,
+                *simhost::task::build(task)?.1.spec(),
+                ctx.cfg.run.seed,
+            ))
+        }
+        other => bail!(
+            "unknown operator {other:?} (rule | none | sim-ideal | sim-consistent | \
+             sim-inconsistent)"
+        ),
     })
 }
 
-/// Decides one frame: the intervention message (expert action when active).
+/// `<run>/operator.csv`: what the operator did and what became of it, one row per event
+/// (`press`, `applied`, `refused`, `release`, `request`).
+pub struct OperatorLog {
+    out: std::io::BufWriter<std::fs::File>,
+}
+
+impl OperatorLog {
+    pub fn create(path: &std::path::Path) -> Result<Self> {
+        let new = !path.exists();
+        let f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .with_context(|| format!("opening {}", path.display()))?;
+        let mut out = std::io::BufWriter::new(f);
+        if new {
+            writeln!(out, "episode,step,event,detail")?;
+        }
+        Ok(Self { out })
+    }
+
+    fn row(&mut self, f: &Frame, event: &str, detail: u32) {
+        // Rare rows, flushed at once so a reader (or a test) sees them while the run goes on.
+        let _ = writeln!(self.out, "{},{},{event},{detail}", f.id.episode, f.id.step);
+        let _ = self.out.flush();
+    }
+}
+
+/// Decides one frame: the intervention message (the expert's or the device's action when
+/// active).
 pub struct Teleop {
     task: Box<dyn Task>,
     operator: Box<dyn Operator>,
+    device_source: bool,
     msg: Intervention,
+    expert: [f32; MAX_ACT],
     segments: u32,
+    /// The operator was in control at the previous frame and no frame has confirmed or
+    /// refused it yet.
+    pending: bool,
+    status: Status,
+    log: Option<OperatorLog>,
     pub intervention_steps: u64,
+    pub refused: u64,
     pub steps: u64,
 }
 
@@ -116,15 +208,43 @@ impl Teleop {
         Ok(Self {
             task,
             operator,
+            device_source: false,
             msg: Intervention::zeroed(),
+            expert: [0.0; MAX_ACT],
             segments: 0,
+            pending: false,
+            status: Status::default(),
+            log: None,
             intervention_steps: 0,
+            refused: 0,
             steps: 0,
         })
     }
 
+    /// Use the device's own action while intervening (falls back to the expert's when the
+    /// device gives none).
+    pub fn with_device_source(mut self, on: bool) -> Self {
+        self.device_source = on;
+        self
+    }
+
+    pub fn with_log(mut self, log: OperatorLog) -> Self {
+        self.log = Some(log);
+        self
+    }
+
     pub fn segments(&self) -> u32 {
         self.segments
+    }
+
+    pub fn status(&self) -> &Status {
+        &self.status
+    }
+
+    fn log(&mut self, f: &Frame, event: &str, detail: u32) {
+        if let Some(l) = &mut self.log {
+            l.row(f, event, detail);
+        }
     }
 
     /// The message for `f`. A repeated frame (same id) gets the same answer again.
@@ -133,57 +253,153 @@ impl Teleop {
             return &self.msg;
         }
         self.steps += 1;
-        if f.has(frame::FIRST) {
+        let first = f.has(frame::FIRST);
+        if first {
             self.segments = 0;
+            self.status.refused = false;
         }
-        let was = self.msg.active != 0 && !f.has(frame::FIRST);
-        let active = self.operator.decide(f);
+        // The applied source of this frame answers the previous frame's message.
+        if self.pending && !first {
+            if f.applied_source == Source::Intervention as u32 {
+                self.log(f, "applied", self.segments);
+            } else {
+                self.refused += 1;
+                self.status.refused = true;
+                self.log(f, "refused", self.segments);
+            }
+        }
+        self.pending = false;
+        let was = self.msg.active != 0 && !first;
+        let dim = f.act_dim as usize;
+        self.task.expert(f.obs(), &mut self.expert[..dim]);
+        let active = self.operator.decide(f, &self.expert[..dim]);
         if active && !was {
             self.segments += 1;
+            self.status.refused = false;
+            self.pending = true;
+            self.log(f, "press", self.segments);
+        } else if !active && was {
+            self.status.refused = false;
+            self.log(f, "release", self.segments);
         }
         self.msg.id = f.id;
         self.msg.active = u32::from(active);
         self.msg.segments = self.segments;
-        self.msg.requests = 0;
+        self.msg.requests = self.operator.requests();
+        if self.msg.requests != 0 {
+            self.log(f, "request", self.msg.requests);
+        }
         self.msg.action = [0.0; MAX_ACT];
         if active {
             self.intervention_steps += 1;
-            let dim = f.act_dim as usize;
-            self.task.expert(f.obs(), &mut self.msg.action[..dim]);
+            let own =
+                self.device_source && self.operator.device_action(f, &mut self.msg.action[..dim]);
+            if !own {
+                self.msg.action[..dim].copy_from_slice(&self.expert[..dim]);
+            }
         }
+        self.status.episode = f.id.episode;
+        self.status.step = f.id.step;
+        self.status.episode_len = f.episode_len;
+        self.status.in_control = f.applied_source;
+        self.status.segments = self.segments;
+        self.status.n_interv = f.n_interv;
+        self.operator.show(&self.status);
         &self.msg
+    }
+
+    /// Requests raised between frames (e-stop, reset): the current frame's message again,
+    /// with them, or None when there are none.
+    pub fn poll_requests(&mut self) -> Option<&Intervention> {
+        let r = self.operator.requests();
+        if r == 0 || self.steps == 0 {
+            return None;
+        }
+        self.msg.requests = r;
+        let id = self.msg.id;
+        if let Some(l) = &mut self.log {
+            let mut f = Frame::zeroed();
+            f.id = id;
+            l.row(&f, "request", r);
+        }
+        Some(&self.msg)
+    }
+
+    /// A watchdog event, for the operator's screen.
+    pub fn on_event(&mut self, e: &Event) {
+        let kind = e.kind;
+        let safety = [
+            EventKind::Violation,
+            EventKind::Veto,
+            EventKind::SegmentRefused,
+            EventKind::Hold,
+            EventKind::EStop,
+            EventKind::FaultReset,
+            EventKind::HeartbeatLost,
+        ];
+        if safety.iter().any(|k| *k as u32 == kind) {
+            self.status.last_event = Some((kind, e.reason, e.id.step));
+        }
+        if kind == EventKind::EStop as u32 {
+            self.status.e_stopped = true;
+        } else if kind == EventKind::FaultReset as u32 {
+            self.status.e_stopped = false;
+        }
+        self.operator.show(&self.status);
     }
 }
 
 /// The teleop role's loop (process or thread).
 pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     let task: TaskId = ctx.cfg.run.task.parse().map_err(anyhow::Error::msg)?;
-    let mut teleop = Teleop::new(task, operator_from_config(ctx)?)?;
+    let operator = operator_from_config(ctx)?;
+    let interactive = operator.interactive();
+    let device_source = match ctx.cfg.teleop.action_source.as_str() {
+        "expert" => false,
+        "device" => true,
+        other => bail!("unknown teleop.action_source {other:?} (expert | device)"),
+    };
+    let log = OperatorLog::create(&ctx.run_dir.join("operator.csv"))?;
+    let mut teleop = Teleop::new(task, operator)?
+        .with_device_source(device_source)
+        .with_log(log);
     let bus = ctx.bus::<S>()?;
     let frames = bus.subscriber::<Frame>(Channel::Frame)?;
+    let events = bus.subscriber::<Event>(Channel::Events)?;
     let out = bus.publisher::<Intervention>(Channel::Intervention)?;
     let wake = bus.listener(Role::Teleop)?;
     let readers = [bus.notifier(Role::Actor)?, bus.notifier(Role::Watchdog)?];
     let mut hb = HeartbeatSender::new(&bus, Role::Teleop, ctx.cfg.run.run_id)?;
+    // A device is read between frames too (an e-stop must not wait for the next frame).
+    let idle = Duration::from_millis(if interactive { 20 } else { 50 });
+    let publish = |msg: Intervention| -> Result<()> {
+        out.send_copy(msg)
+            .map_err(|e| anyhow::anyhow!("publishing intervention: {e:?}"))?;
+        for n in &readers {
+            let _ = n.notify();
+        }
+        Ok(())
+    };
     while !ctx.stopping() {
         let mut newest = None;
         while let Some(f) = frames.receive()? {
             newest = Some(*f);
         }
+        while let Some(e) = events.receive()? {
+            teleop.on_event(&e);
+        }
         if let Some(f) = newest {
-            let msg = *teleop.on_frame(&f);
-            out.send_copy(msg)
-                .map_err(|e| anyhow::anyhow!("publishing intervention: {e:?}"))?;
-            for n in &readers {
-                let _ = n.notify();
-            }
+            publish(*teleop.on_frame(&f))?;
+        } else if let Some(msg) = teleop.poll_requests() {
+            publish(*msg)?;
         } else {
-            shm_schema::wait(&wake, Duration::from_millis(50))?;
+            shm_schema::wait(&wake, idle)?;
         }
         let c = hb.counters();
         c[0] = teleop.steps;
         c[1] = teleop.intervention_steps;
         c[2] = u64::from(teleop.segments);
+        c[3] = teleop.refused;
         hb.tick()?;
     }
     Ok(())
@@ -192,6 +408,15 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    trait DecideF {
+        fn decide_f(&mut self, f: &Frame) -> bool;
+    }
+    impl<O: Operator> DecideF for O {
+        fn decide_f(&mut self, f: &Frame) -> bool {
+            self.decide(f, &[])
+        }
+    }
 
     fn frame(step: u32, dense: f32, flags: u32, src: Source) -> Frame {
         let mut f = Frame::zeroed();
@@ -205,34 +430,34 @@ mod tests {
     #[test]
     fn rule_takes_over_after_patience_and_lets_go_after_hold() {
         let mut r = NoProgressRule::new(3, 2);
-        assert!(!r.decide(&frame(0, 0.0, frame::FIRST, Source::None)));
+        assert!(!r.decide_f(&frame(0, 0.0, frame::FIRST, Source::None)));
         // The first step sets the best; then no progress for 3 steps.
         for s in 1..4 {
-            assert!(!r.decide(&frame(s, 0.0, 0, Source::Policy)));
+            assert!(!r.decide_f(&frame(s, 0.0, 0, Source::Policy)));
         }
-        assert!(r.decide(&frame(4, 0.0, 0, Source::Policy)));
-        assert!(r.decide(&frame(5, 0.0, 0, Source::Intervention)));
-        assert!(!r.decide(&frame(6, 0.0, 0, Source::Intervention)));
+        assert!(r.decide_f(&frame(4, 0.0, 0, Source::Policy)));
+        assert!(r.decide_f(&frame(5, 0.0, 0, Source::Intervention)));
+        assert!(!r.decide_f(&frame(6, 0.0, 0, Source::Intervention)));
     }
 
     #[test]
     fn rule_lets_go_when_the_watchdog_refuses_the_segment() {
         let mut r = NoProgressRule::new(1, 10);
-        r.decide(&frame(0, 0.0, frame::FIRST, Source::None));
-        assert!(!r.decide(&frame(1, 0.0, 0, Source::Policy)));
-        assert!(r.decide(&frame(2, 0.0, 0, Source::Policy)));
+        r.decide_f(&frame(0, 0.0, frame::FIRST, Source::None));
+        assert!(!r.decide_f(&frame(1, 0.0, 0, Source::Policy)));
+        assert!(r.decide_f(&frame(2, 0.0, 0, Source::Policy)));
         // The next frame shows the policy was applied instead: refused, so it lets go
         // (and only tries again after another `patience` steps without progress).
-        assert!(!r.decide(&frame(3, 0.0, 0, Source::Policy)));
-        assert!(r.decide(&frame(4, 0.0, 0, Source::Policy)));
+        assert!(!r.decide_f(&frame(3, 0.0, 0, Source::Policy)));
+        assert!(r.decide_f(&frame(4, 0.0, 0, Source::Policy)));
     }
 
     #[test]
     fn progress_keeps_the_rule_away() {
         let mut r = NoProgressRule::new(2, 5);
-        r.decide(&frame(0, 0.0, frame::FIRST, Source::None));
+        r.decide_f(&frame(0, 0.0, frame::FIRST, Source::None));
         for s in 1..50 {
-            assert!(!r.decide(&frame(s, s as f32, 0, Source::Policy)));
+            assert!(!r.decide_f(&frame(s, s as f32, 0, Source::Policy)));
         }
     }
 

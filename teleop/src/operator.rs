@@ -1,0 +1,579 @@
+//! Simulated operators: people who decide *when* to take over (the HIL-RM protocol; the
+//! expert supplies *what*). The paper's premise (introduction, Fig. 1) is that this timing
+//! is late and inconsistent: two operators marked the same 100 failure videos five times
+//! each; for the first over 50 % of repeated marks differ by more than 10 frames at 30 fps,
+//! for the second 39 % differ by 20–50 frames and 13 % by more than 100.
+//!
+//! A model is three parts, all seeded:
+//! - a **trigger** (when a person would see the policy failing): the task's progress measure
+//!   (dense reward) has not reached a new best for `stall_steps`; a safety violation is
+//!   imminent (the TCP, moving on, would leave the workspace within `lookahead` steps, or a
+//!   speed is within `speed_frac` of its limit); or the applied motion has pointed away from
+//!   the expert's for `deviation_steps` steps;
+//! - a **reaction delay**, drawn per event: lognormal(median, σ) + uniform(0, `judge_s`)
+//!   (how long this person waits to be sure) + with probability `lapse_p` a lapse of
+//!   uniform(`lapse_min_s`, `lapse_max_s`) (looked away, missed the first cue). Once decided
+//!   the person presses even if the cue has passed;
+//! - a **release rule**: hand back once the expert has recovered the situation (progress
+//!   `recover_gain` above the best the policy had reached, after at least `min_hold` steps)
+//!   or after `max_hold` steps, again after a (shorter) drawn delay.
+
+use std::str::FromStr;
+
+use anyhow::{Result, bail};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::Serialize;
+use shm_schema::config::SimOperatorOverrides;
+use shm_schema::{Frame, Source, frame};
+use simhost::task::TaskSpec;
+
+use crate::Operator;
+
+/// Seconds per control step (every HIL-RM task runs at 10 Hz).
+pub const CONTROL_DT: f64 = simhost::sim::CONTROL_DT;
+
+/// A drawn delay in seconds.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Delay {
+    /// Median of the lognormal reaction part (0 = none).
+    pub median_s: f64,
+    /// σ of its logarithm.
+    pub sigma: f64,
+    /// Uniform(0, judge_s) added: the person waits to be sure.
+    pub judge_s: f64,
+    /// Probability of a lapse, which adds uniform(lapse_min_s, lapse_max_s).
+    pub lapse_p: f64,
+    pub lapse_min_s: f64,
+    pub lapse_max_s: f64,
+}
+
+impl Delay {
+    pub const NONE: Delay = Delay {
+        median_s: 0.0,
+        sigma: 0.0,
+        judge_s: 0.0,
+        lapse_p: 0.0,
+        lapse_min_s: 0.0,
+        lapse_max_s: 0.0,
+    };
+
+    pub fn sample(&self, rng: &mut ChaCha8Rng) -> f64 {
+        let mut d = 0.0;
+        if self.median_s > 0.0 {
+            let z: f64 = StandardNormal.sample(rng);
+            d += self.median_s * (self.sigma * z).exp();
+        }
+        if self.judge_s > 0.0 {
+            d += rng.random_range(0.0..self.judge_s);
+        }
+        if self.lapse_p > 0.0 && rng.random_bool(self.lapse_p.clamp(0.0, 1.0)) {
+            d += rng.random_range(self.lapse_min_s..=self.lapse_max_s.max(self.lapse_min_s));
+        }
+        d
+    }
+
+    /// Whole control steps until a person who decided now acts (0 = this step).
+    pub fn sample_steps(&self, rng: &mut ChaCha8Rng) -> u32 {
+        (self.sample(rng) / CONTROL_DT - 1e-9).ceil().max(0.0) as u32
+    }
+}
+
+/// Every parameter of a simulated operator.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct SimParams {
+    pub stall_steps: u32,
+    /// A new best progress must beat the old one by this much.
+    pub progress_eps: f32,
+    /// Imminent exit: the TCP, moving on for `lookahead` steps, would come within
+    /// `margin_m` of a workspace wall.
+    pub lookahead: f64,
+    pub margin_m: f64,
+    /// Imminent over-speed: joint or TCP speed above this fraction of its limit.
+    pub speed_frac: f64,
+    /// Deviation: the applied translation's cosine with the expert's below `deviation_cos`
+    /// for `deviation_steps` consecutive steps (0 = off), while the expert wants to move.
+    pub deviation_steps: u32,
+    pub deviation_cos: f32,
+    pub reaction: Delay,
+    pub release: Delay,
+    pub min_hold: u32,
+    pub max_hold: u32,
+    pub recover_gain: f32,
+}
+
+/// The named models (README: "Simulated operators").
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Preset {
+    /// Reacts at the step the trigger fires and hands back at once when recovered.
+    Ideal,
+    /// Fig. 1's first operator: lognormal(0.8 s, σ 0.5), no lapses.
+    Consistent,
+    /// Fig. 1's second operator: lognormal(0.5 s, σ 0.3) + uniform(0, 2.2 s), and a lapse
+    /// of 4–8 s with probability 0.075.
+    Inconsistent,
+}
+
+impl FromStr for Preset {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        Ok(match s {
+            "sim-ideal" => Preset::Ideal,
+            "sim-consistent" => Preset::Consistent,
+            "sim-inconsistent" => Preset::Inconsistent,
+            other => bail!(
+                "unknown simulated operator {other:?} (sim-ideal | sim-consistent | \
+                 sim-inconsistent)"
+            ),
+        })
+    }
+}
+
+impl Preset {
+    pub fn name(self) -> &'static str {
+        match self {
+            Preset::Ideal => "sim-ideal",
+            Preset::Consistent => "sim-consistent",
+            Preset::Inconsistent => "sim-inconsistent",
+        }
+    }
+
+    pub fn params(self) -> SimParams {
+        let base = SimParams {
+            stall_steps: 5,
+            progress_eps: 1e-3,
+            lookahead: 2.0,
+            margin_m: 0.01,
+            speed_frac: 0.9,
+            deviation_steps: 4,
+            deviation_cos: 0.0,
+            reaction: Delay::NONE,
+            release: Delay::NONE,
+            min_hold: 5,
+            max_hold: 20,
+            recover_gain: 0.25,
+        };
+        match self {
+            Preset::Ideal => base,
+            Preset::Consistent => SimParams {
+                reaction: Delay {
+                    median_s: 0.8,
+                    sigma: 0.5,
+                    ..Delay::NONE
+                },
+                release: Delay {
+                    median_s: 0.4,
+                    sigma: 0.5,
+                    ..Delay::NONE
+                },
+                ..base
+            },
+            Preset::Inconsistent => SimParams {
+                reaction: Delay {
+                    median_s: 0.5,
+                    sigma: 0.3,
+                    judge_s: 2.2,
+                    lapse_p: 0.075,
+                    lapse_min_s: 4.0,
+                    lapse_max_s: 8.0,
+                },
+                release: Delay {
+                    median_s: 0.4,
+                    sigma: 0.5,
+                    judge_s: 1.0,
+                    ..Delay::NONE
+                },
+                ..base
+            },
+        }
+    }
+}
+
+impl SimParams {
+    pub fn with_overrides(mut self, o: &SimOperatorOverrides) -> Self {
+        let r = &mut self.reaction;
+        if let Some(v) = o.stall_steps {
+            self.stall_steps = v;
+        }
+        if let Some(v) = o.delay_median_s {
+            r.median_s = v;
+        }
+        if let Some(v) = o.delay_sigma {
+            r.sigma = v;
+        }
+        if let Some(v) = o.delay_judge_s {
+            r.judge_s = v;
+        }
+        if let Some(v) = o.lapse_p {
+            r.lapse_p = v;
+        }
+        if let Some(v) = o.lapse_min_s {
+            r.lapse_min_s = v;
+        }
+        if let Some(v) = o.lapse_max_s {
+            r.lapse_max_s = v;
+        }
+        if let Some(v) = o.min_hold {
+            self.min_hold = v;
+        }
+        if let Some(v) = o.max_hold {
+            self.max_hold = v;
+        }
+        self
+    }
+}
+
+/// Why the operator decided to take over.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Cue {
+    Stall,
+    ImminentViolation,
+    Deviation,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Phase {
+    Watching,
+    /// Decided at a cue; presses at step `at`.
+    Reacting {
+        at: u32,
+    },
+    /// In control since `since`; recovered once progress reaches `target`.
+    InControl {
+        since: u32,
+        target: f32,
+    },
+    /// Decided to hand back; lets go at step `at`.
+    Releasing {
+        at: u32,
+    },
+}
+
+/// A seeded simulated person (see the module comment).
+pub struct SimOperator {
+    p: SimParams,
+    spec: TaskSpec,
+    rng: ChaCha8Rng,
+    phase: Phase,
+    best: f32,
+    since_best: u32,
+    deviating: u32,
+    prev_expert: [f32; 3],
+    has_prev: bool,
+    prev_tcp: [f64; 3],
+    /// `prev_tcp` is a real position (a FIRST frame's facts are the reset's, not a step's).
+    has_tcp: bool,
+    pub last_cue: Option<Cue>,
+}
+
+impl SimOperator {
+    pub fn new(p: SimParams, spec: TaskSpec, seed: u64) -> Self {
+        Self {
+            p,
+            spec,
+            rng: ChaCha8Rng::seed_from_u64(seed ^ 0x6f70_6572_6174_6f72),
+            phase: Phase::Watching,
+            best: f32::MIN,
+            since_best: 0,
+            deviating: 0,
+            prev_expert: [0.0; 3],
+            has_prev: false,
+            prev_tcp: [0.0; 3],
+            has_tcp: false,
+            last_cue: None,
+        }
+    }
+
+    pub fn params(&self) -> &SimParams {
+        &self.p
+    }
+
+    fn n_trans(&self) -> usize {
+        self.spec.action.continuous.len().min(3)
+    }
+
+    /// The cue this frame gives, if any (updates the progress and deviation trackers).
+    fn cue(&mut self, f: &Frame) -> Option<Cue> {
+        if f.dense_reward > self.best + self.p.progress_eps {
+            self.best = f.dense_reward;
+            self.since_best = 0;
+        } else {
+            self.since_best += 1;
+        }
+        // Deviation: the motion that led here against what the expert wanted there.
+        let n = self.n_trans();
+        if self.has_prev && self.p.deviation_steps > 0 {
+            let (mut dot, mut na, mut ne) = (0.0f32, 0.0f32, 0.0f32);
+            for i in 0..n {
+                dot += f.applied[i] * self.prev_expert[i];
+                na += f.applied[i] * f.applied[i];
+                ne += self.prev_expert[i] * self.prev_expert[i];
+            }
+            let moving = ne.sqrt() > 0.3 && na.sqrt() > 1e-3;
+            if moving && dot / (na.sqrt() * ne.sqrt()) < self.p.deviation_cos {
+                self.deviating += 1;
+            } else {
+                self.deviating = 0;
+            }
+        }
+        let tcp = tcp_mid(f);
+        let imminent = self.has_tcp && self.imminent(f, tcp);
+        self.prev_tcp = tcp;
+        self.has_tcp = !f.has(frame::FIRST);
+        if imminent {
+            Some(Cue::ImminentViolation)
+        } else if self.p.stall_steps > 0 && self.since_best >= self.p.stall_steps {
+            Some(Cue::Stall)
+        } else if self.p.deviation_steps > 0 && self.deviating >= self.p.deviation_steps {
+            Some(Cue::Deviation)
+        } else {
+            None
+        }
+    }
+
+    fn imminent(&self, f: &Frame, tcp: [f64; 3]) -> bool {
+        let s = &self.spec.safety;
+        if f.facts.joint_vel_ratio >= self.p.speed_frac * s.joint_vel_fraction
+            || f.facts.tcp_speed >= self.p.speed_frac * s.tcp_speed_max
+        {
+            return true;
+        }
+        let w = &s.workspace;
+        (0..3).any(|i| {
+            let v = tcp[i] - self.prev_tcp[i];
+            let ahead = tcp[i] + self.p.lookahead * v;
+            (v < 0.0 && ahead < w.min[i] + self.p.margin_m)
+                || (v > 0.0 && ahead > w.max[i] - self.p.margin_m)
+        })
+    }
+
+    fn reset_watch(&mut self, f: &Frame) {
+        self.best = f.dense_reward;
+        self.since_best = 0;
+        self.deviating = 0;
+    }
+}
+
+fn tcp_mid(f: &Frame) -> [f64; 3] {
+    let (a, b) = (f.facts.tcp_min, f.facts.tcp_max);
+    [
+        (a[0] + b[0]) / 2.0,
+        (a[1] + b[1]) / 2.0,
+        (a[2] + b[2]) / 2.0,
+    ]
+}
+
+impl Operator for SimOperator {
+    fn decide(&mut self, f: &Frame, expert: &[f32]) -> bool {
+        let step = f.id.step;
+        if f.has(frame::FIRST) {
+            self.phase = Phase::Watching;
+            self.best = f32::MIN;
+            self.has_prev = false;
+            self.last_cue = None;
+        }
+        let cue = self.cue(f);
+        let n = self.n_trans().min(expert.len());
+        self.prev_expert = [0.0; 3];
+        self.prev_expert[..n].copy_from_slice(&expert[..n]);
+        self.has_prev = true;
+        if f.has(frame::DONE) {
+            self.phase = Phase::Watching;
+            return false;
+        }
+        // The watchdog refused the segment (limit reached): let go and watch again.
+        let refused = matches!(
+            self.phase,
+            Phase::InControl { .. } | Phase::Releasing { .. }
+        ) && f.applied_source != Source::Intervention as u32;
+        if refused {
+            self.phase = Phase::Watching;
+            self.reset_watch(f);
+            return false;
+        }
+        loop {
+            match self.phase {
+                Phase::Watching => {
+                    let Some(c) = cue else { return false };
+                    self.last_cue = Some(c);
+                    let d = self.p.reaction.sample_steps(&mut self.rng);
+                    self.phase = Phase::Reacting { at: step + d };
+                }
+                Phase::Reacting { at } => {
+                    if step < at {
+                        return false;
+                    }
+                    // Recovered = clearly beyond the best the policy had reached.
+                    let target = self.best.max(f.dense_reward) + self.p.recover_gain;
+                    self.phase = Phase::InControl {
+                        since: step,
+                        target,
+                    };
+                    return true;
+                }
+                Phase::InControl { since, target } => {
+                    let held = step - since;
+                    let recovered = held >= self.p.min_hold && f.dense_reward >= target;
+                    if !(recovered || held >= self.p.max_hold) {
+                        return true;
+                    }
+                    let d = self.p.release.sample_steps(&mut self.rng);
+                    self.phase = Phase::Releasing { at: step + d };
+                }
+                Phase::Releasing { at } => {
+                    if step < at {
+                        return true;
+                    }
+                    self.phase = Phase::Watching;
+                    self.reset_watch(f);
+                    return false;
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use simhost::TaskId;
+
+    fn spec() -> TaskSpec {
+        *simhost::task::build(TaskId::PickCube).unwrap().1.spec()
+    }
+
+    fn frame(step: u32, dense: f32, flags: u32, src: Source) -> Frame {
+        let mut f = Frame::zeroed();
+        f.id.step = step;
+        f.dense_reward = dense;
+        f.flags = flags;
+        f.applied_source = src as u32;
+        // Mid-workspace, at rest.
+        let w = spec().safety.workspace;
+        for i in 0..3 {
+            let c = (w.min[i] + w.max[i]) / 2.0;
+            f.facts.tcp_min[i] = c;
+            f.facts.tcp_max[i] = c;
+        }
+        f
+    }
+
+    fn no_deviation(mut p: SimParams) -> SimParams {
+        p.deviation_steps = 0;
+        p
+    }
+
+    #[test]
+    fn ideal_takes_over_at_the_stall_and_hands_back_when_recovered() {
+        let mut p = no_deviation(Preset::Ideal.params());
+        p.stall_steps = 3;
+        p.min_hold = 2;
+        let mut o = SimOperator::new(p, spec(), 1);
+        assert!(!o.decide(&frame(0, 0.1, frame::FIRST, Source::None), &[]));
+        for s in 1..3 {
+            assert!(!o.decide(&frame(s, 0.1, 0, Source::Policy), &[]));
+        }
+        // Third step without progress: the ideal operator is in control at once.
+        assert!(o.decide(&frame(3, 0.1, 0, Source::Policy), &[]));
+        assert_eq!(o.last_cue, Some(Cue::Stall));
+        // Held for min_hold, but not recovered (needs 0.1 + 0.25).
+        for s in 4..7 {
+            assert!(o.decide(&frame(s, 0.2, 0, Source::Intervention), &[]));
+        }
+        assert!(!o.decide(&frame(7, 0.4, 0, Source::Intervention), &[]));
+    }
+
+    #[test]
+    fn the_reaction_delay_postpones_the_takeover_by_the_drawn_steps() {
+        let mut p = no_deviation(Preset::Ideal.params());
+        p.stall_steps = 2;
+        p.reaction = Delay {
+            median_s: 0.0,
+            sigma: 0.0,
+            judge_s: 0.0,
+            lapse_p: 1.0,
+            lapse_min_s: 0.7,
+            lapse_max_s: 0.7,
+        };
+        let mut o = SimOperator::new(p, spec(), 1);
+        o.decide(&frame(0, 0.0, frame::FIRST, Source::None), &[]);
+        let first = (1..40)
+            .find(|&s| o.decide(&frame(s, 0.0, 0, Source::Policy), &[]))
+            .unwrap();
+        // Cue at step 2 (two steps without a new best), 0.7 s = 7 steps later.
+        assert_eq!(first, 9);
+    }
+
+    #[test]
+    fn a_refused_segment_makes_the_operator_let_go() {
+        let mut p = no_deviation(Preset::Ideal.params());
+        p.stall_steps = 1;
+        let mut o = SimOperator::new(p, spec(), 1);
+        o.decide(&frame(0, 0.0, frame::FIRST, Source::None), &[]);
+        assert!(o.decide(&frame(1, 0.0, 0, Source::Policy), &[]));
+        assert!(!o.decide(&frame(2, 0.0, 0, Source::Policy), &[]));
+    }
+
+    #[test]
+    fn moving_towards_a_wall_is_an_imminent_violation() {
+        let p = no_deviation(Preset::Ideal.params());
+        let mut o = SimOperator::new(p, spec(), 1);
+        let w = spec().safety.workspace;
+        let mut f = frame(0, 0.0, frame::FIRST, Source::None);
+        f.facts.tcp_min[0] = w.max[0] - 0.07;
+        f.facts.tcp_max[0] = w.max[0] - 0.07;
+        o.decide(&f, &[]);
+        // 1 cm a step towards the upper x wall: not yet imminent 6 cm away.
+        f.flags = 0;
+        f.id.step = 1;
+        f.dense_reward = 1.0;
+        f.facts.tcp_min[0] = w.max[0] - 0.06;
+        f.facts.tcp_max[0] = w.max[0] - 0.06;
+        assert!(
+            !o.decide(&f, &[]),
+            "6 cm away at 1 cm a step is not imminent"
+        );
+        // 3 cm a step, 3 cm away: in 2 steps it is outside.
+        f.id.step = 2;
+        f.dense_reward = 2.0;
+        f.facts.tcp_min[0] = w.max[0] - 0.03;
+        f.facts.tcp_max[0] = w.max[0] - 0.03;
+        assert!(o.decide(&f, &[]));
+        assert_eq!(o.last_cue, Some(Cue::ImminentViolation));
+    }
+
+    #[test]
+    fn moving_against_the_expert_is_a_deviation() {
+        let mut p = Preset::Ideal.params();
+        p.stall_steps = 0;
+        p.deviation_steps = 3;
+        let mut o = SimOperator::new(p, spec(), 1);
+        let expert = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0];
+        o.decide(&frame(0, 0.0, frame::FIRST, Source::None), &expert);
+        let mut decided = None;
+        for s in 1..10 {
+            let mut f = frame(s, 0.0, 0, Source::Policy);
+            f.applied[0] = -0.5;
+            if o.decide(&f, &expert) {
+                decided = Some(s);
+                break;
+            }
+        }
+        assert_eq!(decided, Some(3));
+        assert_eq!(o.last_cue, Some(Cue::Deviation));
+    }
+
+    #[test]
+    fn delays_are_reproducible_per_seed_and_differ_between_seeds() {
+        let d = Preset::Inconsistent.params().reaction;
+        let draw = |seed| {
+            let mut r = ChaCha8Rng::seed_from_u64(seed);
+            (0..20).map(|_| d.sample_steps(&mut r)).collect::<Vec<_>>()
+        };
+        assert_eq!(draw(3), draw(3));
+        assert_ne!(draw(3), draw(4));
+        assert!(draw(3).iter().all(|&s| s < 120));
+    }
+}
