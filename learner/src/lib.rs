@@ -139,6 +139,12 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     let mut checkpoints = 0u64;
     let mut last_publish = learner.agent.counters().updates;
     let mut last_ckpt = last_publish;
+    let next_multiple = |steps: u64| {
+        steps
+            .checked_div(lc.snapshot_every_steps)
+            .map_or(u64::MAX, |k| (k + 1) * lc.snapshot_every_steps)
+    };
+    let mut next_snapshot = next_multiple(learner.agent.counters().env_steps);
     let (mut rate_t, mut rate_u, mut rate) = (Instant::now(), last_publish, 0.0f64);
     while !ctx.stopping() {
         while let Some(t) = inbox.receive()? {
@@ -197,6 +203,16 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
         if u >= last_publish + lc.publish_every.max(1) {
             publish(&learner)?;
             last_publish = u;
+        }
+        let env_steps = learner.agent.counters().env_steps;
+        if lc.snapshot_every_steps > 0 && env_steps >= next_snapshot {
+            // The policy at this many environment steps, for the learning curve.
+            let p = ctx
+                .run_dir
+                .join("checkpoints")
+                .join(format!("step_{env_steps:08}.safetensors"));
+            learner.agent.save(&p)?;
+            next_snapshot = next_multiple(env_steps);
         }
         if u >= last_ckpt + lc.checkpoint_every.max(1) {
             learner.checkpoint()?;

@@ -104,6 +104,9 @@ pub struct LearnerSection {
     pub publish_every: u64,
     /// Write a checkpoint every this many updates (and at shutdown).
     pub checkpoint_every: u64,
+    /// Keep a copy of the policy every this many environment steps
+    /// (`checkpoints/step_<N>.safetensors`, for the learning curve; 0 = none).
+    pub snapshot_every_steps: u64,
     /// Fit the observation normalisation to the warm-up transitions (then written into
     /// `[agent]` of the run's config.toml and sent with the weights).
     pub obs_norm: bool,
@@ -117,6 +120,7 @@ impl Default for LearnerSection {
             warmup: 500,
             publish_every: 10,
             checkpoint_every: 500,
+            snapshot_every_steps: 1000,
             obs_norm: true,
         }
     }
@@ -207,6 +211,8 @@ pub struct SupervisorSection {
     pub backoff_ms: u64,
     /// Evaluation trials after training (0 = none).
     pub eval_trials: u32,
+    /// Evaluation trials per learning-curve snapshot after training (0 = no curve).
+    pub curve_trials: u32,
     /// Niceness of the learner process (0..=19): the control path then preempts it on a
     /// shared core instead of waiting for its time slice.
     pub learner_nice: i32,
@@ -219,6 +225,7 @@ impl Default for SupervisorSection {
             restart_window_s: 60,
             backoff_ms: 200,
             eval_trials: 100,
+            curve_trials: 20,
             learner_nice: 10,
         }
     }

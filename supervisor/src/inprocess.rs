@@ -188,6 +188,42 @@ pub struct EvalReport {
 /// Evaluates a run directory's newest checkpoint (multi-process or in-process run):
 /// deterministic policy, no intervention, safety enforced.
 pub fn evaluate_run(run: &Path, trials: u32, seed: u64, disturb: bool) -> Result<EvalReport> {
+    let ck = run.join("checkpoints").join("latest.safetensors");
+    evaluate_checkpoint(run, &ck, trials, seed, disturb)
+}
+
+/// The learning curve of a run: each `checkpoints/step_<N>.safetensors` snapshot evaluated
+/// like [`evaluate_run`], in step order.
+pub fn evaluate_curve(run: &Path, trials: u32, seed: u64) -> Result<Vec<(u64, EvalReport)>> {
+    let dir = run.join("checkpoints");
+    let mut snaps: Vec<(u64, std::path::PathBuf)> = std::fs::read_dir(&dir)
+        .with_context(|| format!("listing {}", dir.display()))?
+        .filter_map(|e| {
+            let p = e.ok()?.path();
+            let step = p
+                .file_name()?
+                .to_str()?
+                .strip_prefix("step_")?
+                .strip_suffix(".safetensors")?
+                .parse()
+                .ok()?;
+            Some((step, p))
+        })
+        .collect();
+    snaps.sort();
+    snaps
+        .into_iter()
+        .map(|(step, p)| Ok((step, evaluate_checkpoint(run, &p, trials, seed, false)?)))
+        .collect()
+}
+
+pub fn evaluate_checkpoint(
+    run: &Path,
+    ck: &Path,
+    trials: u32,
+    seed: u64,
+    disturb: bool,
+) -> Result<EvalReport> {
     let cfg_path = run.join("config.toml");
     let text = std::fs::read_to_string(&cfg_path)
         .with_context(|| format!("reading {}", cfg_path.display()))?;
@@ -204,9 +240,8 @@ pub fn evaluate_run(run: &Path, trials: u32, seed: u64, disturb: bool) -> Result
         .context("the run's config has no [agent] section")?;
     let cfg = AgentConfig::from_toml_str(&agent_table.to_string())?;
     let mut agent = Agent::new(&cfg)?;
-    let ck = run.join("checkpoints").join("latest.safetensors");
     agent
-        .load(&ck)
+        .load(ck)
         .with_context(|| format!("loading {}", ck.display()))?;
     let (success_rate, violation_rate, mean_episode_len) =
         evaluate_with(&agent, task, seed, trials, disturb)?;
@@ -220,6 +255,23 @@ pub fn evaluate_run(run: &Path, trials: u32, seed: u64, disturb: bool) -> Result
 
 fn evaluate(agent: &Agent, task: TaskId, seed: u64, trials: u32) -> Result<(f64, f64, f64)> {
     evaluate_with(agent, task, seed, trials, false)
+}
+
+/// One evaluation episode, for looking at how a policy fails.
+#[derive(Clone, Debug, Serialize)]
+pub struct EpisodeTrace {
+    pub len: u32,
+    pub success: bool,
+    pub violation: Option<&'static str>,
+    pub max_dense: f32,
+    pub final_dense: f32,
+    pub gripper_changes: u32,
+}
+
+thread_local! {
+    /// Set by `gains eval --episodes`: every evaluated episode is appended here.
+    pub static TRACE: std::cell::RefCell<Option<Vec<EpisodeTrace>>> =
+        const { std::cell::RefCell::new(None) };
 }
 
 fn evaluate_with(
@@ -236,17 +288,36 @@ fn evaluate_with(
     let mut env = Env::new(cfg)?;
     let mut action = vec![0.0f32; env.spec().action.dim()];
     let (mut succ, mut viol, mut len) = (0u32, 0u32, 0u64);
+    let n_cont = env.spec().action.continuous.len();
     for _ in 0..trials {
         let mut obs = env.reset().to_vec();
+        let (mut max_dense, mut changes, mut last_grip) = (f32::MIN, 0u32, None);
         loop {
             let d = policy.act(&obs, Mode::Eval)?;
             to_env_action(&d, &mut action);
+            if let Some(&g) = action.get(n_cont) {
+                changes += u32::from(last_grip.is_some_and(|l| l != g));
+                last_grip = Some(g);
+            }
             let o = env.step(&action)?;
             obs.copy_from_slice(env.obs());
+            max_dense = max_dense.max(o.dense_reward);
             if o.terminated || o.truncated {
                 succ += u32::from(o.success);
                 viol += u32::from(o.violation.is_some());
                 len += u64::from(o.step);
+                TRACE.with_borrow_mut(|t| {
+                    if let Some(t) = t {
+                        t.push(EpisodeTrace {
+                            len: o.step,
+                            success: o.success,
+                            violation: o.violation.map(|v| v.name()),
+                            max_dense,
+                            final_dense: o.dense_reward,
+                            gripper_changes: changes,
+                        });
+                    }
+                });
                 break;
             }
         }

@@ -49,6 +49,13 @@ struct EvalArgs {
     seed: u64,
     #[arg(long)]
     disturb: bool,
+    /// Evaluate every snapshot (`checkpoints/step_<N>`) instead: the learning curve.
+    #[arg(long)]
+    curve: bool,
+    /// Also print one line per episode (length, outcome, best and final progress, gripper
+    /// changes): how the policy fails.
+    #[arg(long)]
+    episodes: bool,
     #[arg(long)]
     json: bool,
 }
@@ -484,6 +491,7 @@ fn train(a: TrainArgs) -> Result<()> {
         );
     }
     let trials = cfg.supervisor.eval_trials;
+    let curve_trials = cfg.supervisor.curve_trials;
     let seed = cfg.run.seed;
     let summary = launch::supervise(launch::Supervise {
         run_dir: out.clone(),
@@ -509,6 +517,10 @@ fn train(a: TrainArgs) -> Result<()> {
         summary.wall_s
     );
     let mut report = serde_json::to_value(&summary)?;
+    if curve_trials > 0 {
+        let curve = print_curve(&out, curve_trials, seed.wrapping_add(1_000_003))?;
+        report["curve"] = serde_json::to_value(&curve)?;
+    }
     if trials > 0 {
         let e = inprocess::evaluate_run(&out, trials, seed.wrapping_add(1_000_003), false)?;
         println!(
@@ -526,8 +538,59 @@ fn train(a: TrainArgs) -> Result<()> {
     Ok(())
 }
 
+/// Evaluates the run's snapshots, prints the curve and writes `<run>/curve.csv`.
+fn print_curve(
+    run: &std::path::Path,
+    trials: u32,
+    seed: u64,
+) -> Result<Vec<(u64, inprocess::EvalReport)>> {
+    let curve = inprocess::evaluate_curve(run, trials, seed)?;
+    let mut csv = String::from("env_steps,success_rate,violation_rate,mean_episode_len,trials\n");
+    for (step, e) in &curve {
+        println!(
+            "curve: {step:>6} env steps: success {:5.1} % ({} trials), violations {:4.1} %, length {:.1}",
+            100.0 * e.success_rate,
+            e.trials,
+            100.0 * e.violation_rate,
+            e.mean_episode_len
+        );
+        csv += &format!(
+            "{step},{:.4},{:.4},{:.2},{}\n",
+            e.success_rate, e.violation_rate, e.mean_episode_len, e.trials
+        );
+    }
+    std::fs::write(run.join("curve.csv"), csv)?;
+    Ok(curve)
+}
+
 fn eval(a: EvalArgs) -> Result<()> {
+    if a.curve {
+        print_curve(&a.run, a.trials, a.seed)?;
+        return Ok(());
+    }
+    if a.episodes {
+        inprocess::TRACE.with_borrow_mut(|t| *t = Some(Vec::new()));
+    }
     let e = inprocess::evaluate_run(&a.run, a.trials, a.seed, a.disturb)?;
+    for (i, t) in inprocess::TRACE
+        .with_borrow_mut(|t| t.take())
+        .unwrap_or_default()
+        .iter()
+        .enumerate()
+    {
+        println!(
+            "episode {i:3}: {:>3} steps, {:<16} best progress {:.3}, final {:.3}, gripper changes {}",
+            t.len,
+            if t.success {
+                "success"
+            } else {
+                t.violation.unwrap_or("timeout")
+            },
+            t.max_dense,
+            t.final_dense,
+            t.gripper_changes
+        );
+    }
     println!(
         "{}: {} trials (seed {}, disturb {}): success {:.1} %, violations {:.1} %, mean episode length {:.1}",
         a.run.display(),

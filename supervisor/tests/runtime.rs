@@ -32,7 +32,8 @@ fn write_config(dir: &Path, extra: &str) -> PathBuf {
     std::fs::write(
         &p,
         format!(
-            "[learner]\nwarmup = 64\ncheckpoint_every = 25\npublish_every = 5\n\n\
+            "[learner]\nwarmup = 64\ncheckpoint_every = 25\npublish_every = 5\n\
+             snapshot_every_steps = 100\n\n[supervisor]\ncurve_trials = 1\n\n\
              [agent]\nbatch_size = 64\n{extra}"
         ),
     )
@@ -152,6 +153,17 @@ fn five_processes_train_pick_cube_and_every_transition_arrives() {
         assert_eq!(r[1], 0, "{j}");
     }
     assert!(j["eval"]["trials"].as_u64() == Some(2), "{j}");
+    // The learning curve: a policy snapshot every 100 env steps, each evaluated.
+    let curve = j["curve"].as_array().unwrap();
+    assert!(curve.len() >= 2, "{j}");
+    let mut last = 0;
+    for p in curve {
+        let step = p[0].as_u64().unwrap();
+        assert!(step >= last + 100, "{j}");
+        assert_eq!(p[1]["trials"], 1, "{j}");
+        last = step;
+    }
+    assert!(dir.join("curve.csv").exists());
     for role in ["simhost", "actor", "learner", "teleop", "watchdog"] {
         assert!(
             dir.join("logs").join(format!("{role}.log")).exists(),
