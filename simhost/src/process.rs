@@ -117,7 +117,7 @@ impl Plant {
                 let dim = self.frame.act_dim as usize;
                 let src = Source::from_u32(c.source);
                 match self.env.validate(&c.action[..dim]) {
-                    Ok(()) => self.step(&c.action[..dim].to_owned_array(), src, false)?,
+                    Ok(()) => self.step(&c.action, src, false)?,
                     Err(e) => {
                         // The watchdog validates first; this is a second line of defence.
                         tracing::warn!("refusing an invalid command ({e}); holding");
@@ -197,18 +197,6 @@ impl Plant {
         f.prev_end = EpisodeEnd::None as u32;
         f.prev_reason = Reason::None as u32;
         Ok(())
-    }
-}
-
-trait ToOwnedArray {
-    fn to_owned_array(&self) -> [f32; MAX_ACT];
-}
-
-impl ToOwnedArray for [f32] {
-    fn to_owned_array(&self) -> [f32; MAX_ACT] {
-        let mut a = [0.0; MAX_ACT];
-        a[..self.len()].copy_from_slice(self);
-        a
     }
 }
 
