@@ -49,7 +49,7 @@ use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 
 /// Bumped by hand when a message's meaning changes without its layout changing.
-pub const SCHEMA_VERSION: u32 = 1;
+pub const SCHEMA_VERSION: u32 = 2;
 /// Largest policy observation of any HIL-RM task (state mode), padded.
 pub const MAX_OBS: usize = 64;
 /// Largest action (continuous + one discrete component).
@@ -110,7 +110,11 @@ pub mod frame {
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum EpisodeEnd {
     None = 0,
+    /// The task's success, or the operator's mark ([`Frame::prev_reason`] is
+    /// [`Reason::OperatorSuccess`]).
     Success = 1,
+    /// The length limit, or the operator's reset request ([`Reason::OperatorReset`]): not
+    /// terminal, the value of the last state is bootstrapped.
     Truncated = 2,
     /// The watchdog terminated it; [`Frame::prev_reason`] holds the [`Reason`].
     Terminated = 3,
@@ -166,6 +170,12 @@ pub enum Reason {
     HeartbeatLost = 10,
     EStop = 11,
     Operator = 12,
+    /// The operator marked the episode a success (`intervention::MARK_SUCCESS`).
+    OperatorSuccess = 13,
+    /// The operator marked the episode a failure (`intervention::MARK_FAILURE`).
+    OperatorFailure = 14,
+    /// The operator asked for a new episode (`intervention::RESET`, no fault latched).
+    OperatorReset = 15,
 }
 
 impl Reason {
@@ -184,6 +194,9 @@ impl Reason {
             10 => HeartbeatLost,
             11 => EStop,
             12 => Operator,
+            13 => OperatorSuccess,
+            14 => OperatorFailure,
+            15 => OperatorReset,
             _ => None,
         }
     }
@@ -204,6 +217,20 @@ impl Reason {
             HeartbeatLost => "heartbeat_lost",
             EStop => "e_stop",
             Operator => "operator",
+            OperatorSuccess => "operator_success",
+            OperatorFailure => "operator_failure",
+            OperatorReset => "operator_reset",
+        }
+    }
+
+    /// How an episode ended by `Verdict::Terminate` with this reason is reported on the next
+    /// `FIRST` frame: an operator's success mark counts as a success and a reset request as a
+    /// truncation (the episode could have gone on); everything else as terminated.
+    pub fn terminated_as(self) -> EpisodeEnd {
+        match self {
+            Reason::OperatorSuccess => EpisodeEnd::Success,
+            Reason::OperatorReset => EpisodeEnd::Truncated,
+            _ => EpisodeEnd::Terminated,
         }
     }
 
@@ -275,7 +302,10 @@ pub struct Intervention {
     pub requests: u32,
 }
 
-/// Bits of [`Intervention::requests`] (keyboard / gamepad).
+/// Bits of [`Intervention::requests`] (keyboard / gamepad). The marks and the reset end the
+/// episode named by the message's id (the watchdog's `Terminate` with
+/// `Reason::OperatorSuccess` / `OperatorFailure` / `OperatorReset`); a request for an episode
+/// that has already ended is dropped.
 pub mod intervention {
     pub const MARK_SUCCESS: u32 = 1;
     pub const MARK_FAILURE: u32 = 1 << 1;

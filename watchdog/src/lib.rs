@@ -24,7 +24,14 @@
 //! Operator requests act when the intervention message arrives: `E_STOP` latches at once;
 //! `RESET` while latched unlatches (`FaultReset`) and ends the stopped episode with
 //! `Terminate(EStop)`: sent at once for the frame answered with `EStop` (the plant is
-//! waiting on it), else with the next frame of a running episode. In real-time mode a frame
+//! waiting on it), else with the next frame of a running episode. Without a latched fault,
+//! `MARK_FAILURE`, `MARK_SUCCESS` and `RESET` (in that order of precedence) end the episode
+//! the message names with the next command for one of its frames: `Terminate` with
+//! `OperatorFailure`, `OperatorSuccess` or `OperatorReset`, and `EpisodeEnd` reporting it as
+//! terminated, a success or a truncation ([`Reason::terminated_as`]). A mark for an episode
+//! that already ended (or ends by itself at that frame: `DONE`) is dropped, and so is a
+//! success or failure mark on a `FIRST` frame (nothing happened yet to label); a reset there
+//! starts another episode. In real-time mode a frame
 //! with no action by its deadline gets `Hold(MissedDeadline)`; `estop_after_misses` misses in
 //! a row latch the e-stop, and a late action for an answered frame is dropped.
 
@@ -39,7 +46,7 @@ use shm_schema::config::{Mode, WatchdogSection};
 use shm_schema::process::{HeartbeatSender, RoleCtx};
 use shm_schema::{
     ActionMsg, Channel, Command, EpisodeEnd, Event, EventKind, Facts, Frame, Heartbeat,
-    Intervention, MAX_ACT, Reason, Role, Source, Verdict, frame, intervention, now_ns,
+    Intervention, MAX_ACT, Reason, Role, Source, StepId, Verdict, frame, intervention, now_ns,
 };
 use simhost::safety::{SafetyFacts, SafetyLimits, Violation};
 use simhost::{TaskId, TaskSpec};
@@ -116,6 +123,8 @@ pub struct Stats {
     pub superseded_frames: u64,
     pub fault_resets: u64,
     pub segments: u64,
+    /// Episodes the operator ended (success / failure marks, resets).
+    pub operator_ends: u64,
 }
 
 impl Stats {
@@ -169,6 +178,9 @@ pub struct Judge {
     consecutive_misses: u32,
     /// The current frame was answered with `EStop` (the plant waits for the reset).
     stopped_here: bool,
+    /// The operator's end of an episode (success / failure mark, reset), waiting for the next
+    /// command for a frame of the episode it names.
+    marked: Option<(StepId, Reason)>,
 
     last_beat: [u64; 5],
     lost: [bool; 5],
@@ -207,6 +219,7 @@ impl Judge {
             terminate_next: false,
             consecutive_misses: 0,
             stopped_here: false,
+            marked: None,
             last_beat: [0; 5],
             lost: [false; 5],
             counts: [0; 10],
@@ -310,8 +323,36 @@ impl Judge {
             if self.stopped_here {
                 return Some(self.terminate_after_reset(now));
             }
+            return None;
+        }
+        let r = i.requests;
+        let why = if r & intervention::MARK_FAILURE != 0 {
+            Reason::OperatorFailure
+        } else if r & intervention::MARK_SUCCESS != 0 {
+            Reason::OperatorSuccess
+        } else if r & intervention::RESET != 0 {
+            Reason::OperatorReset
+        } else {
+            return None;
+        };
+        // A stopped plant only ends its episode through a fault reset; the first mark of an
+        // episode stands (a repeated message carries it again).
+        if !self.latched && self.marked.is_none() {
+            self.marked = Some((i.id, why));
         }
         None
+    }
+
+    /// The operator's end for frame `f`, if one is waiting for it (see the crate docs).
+    fn take_mark(&mut self, f: &Frame) -> Option<Reason> {
+        let (id, why) = self.marked?;
+        if id.run == f.id.run && id.episode > f.id.episode {
+            return None; // for an episode this watchdog has not seen yet: keep it
+        }
+        self.marked = None;
+        let ours = id.run == f.id.run && id.episode == f.id.episode;
+        let started = !f.has(frame::FIRST) || why == Reason::OperatorReset;
+        (ours && started && !f.has(frame::DONE)).then_some(why)
     }
 
     fn latch(&mut self, why: Reason, now: u64) {
@@ -407,6 +448,10 @@ impl Judge {
             } else {
                 return self.terminate_after_reset(now);
             }
+        }
+        if let Some(why) = self.take_mark(&f) {
+            self.stats.operator_ends += 1;
+            return self.end(Verdict::Terminate, why.terminated_as(), why, now);
         }
         if !f.has(frame::FIRST) {
             if f.has(frame::DONE) && f.has(frame::SUCCESS) {
@@ -761,7 +806,7 @@ mod tests {
     use super::*;
     use iceoryx2::prelude::local;
     use shm_schema::config::RunConfig;
-    use shm_schema::{Bus, StepId};
+    use shm_schema::Bus;
     use std::sync::Arc;
     use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
@@ -1089,6 +1134,118 @@ mod tests {
         );
         assert_eq!(j.stats().e_stops, 1);
         assert_eq!(j.stats().fault_resets, 1);
+    }
+
+    /// The operator's message for `f` with `requests`, then the actor's action: the command.
+    fn marked(j: &mut Judge, f: &Frame, requests: u32) -> Command {
+        j.on_frame(f, 0);
+        assert!(j.on_intervention(&operator(f, requests), 0).is_none());
+        j.on_action(&action(f, Source::Policy), 0)
+            .expect("a pending frame is answered")
+    }
+
+    #[test]
+    fn operator_marks_and_reset_end_the_episode_with_their_reason() {
+        use intervention::{MARK_FAILURE, MARK_SUCCESS, RESET};
+        let cases = [
+            (MARK_SUCCESS, Reason::OperatorSuccess, EpisodeEnd::Success),
+            (MARK_FAILURE, Reason::OperatorFailure, EpisodeEnd::Terminated),
+            (RESET, Reason::OperatorReset, EpisodeEnd::Truncated),
+            // Both marks at once: the failure stands.
+            (
+                MARK_SUCCESS | MARK_FAILURE,
+                Reason::OperatorFailure,
+                EpisodeEnd::Terminated,
+            ),
+        ];
+        let dir = std::env::temp_dir().join(unique("marks"));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut log = EventLog::open(&dir.join("events.csv")).unwrap();
+        for (ep, (bits, reason, how)) in cases.into_iter().enumerate() {
+            let mut j = judge(Mode::Lockstep);
+            let ep = ep as u64;
+            let first = frame(ep, 0, frame::FIRST);
+            step(&mut j, &first, &action(&first, Source::Policy));
+            events(&mut j);
+            let c = marked(&mut j, &frame(ep, 3, 0), bits);
+            assert_eq!(verdict(&c), Verdict::Terminate, "{reason:?}");
+            assert_eq!(Reason::from_u32(c.reason), reason);
+            assert_eq!(c.source, Source::None as u32);
+            let ev = events(&mut j);
+            assert_eq!(ev.len(), 1, "no violation or other event: {ev:?}");
+            assert_eq!(ev[0].kind, EventKind::EpisodeEnd as u32);
+            assert_eq!(Reason::from_u32(ev[0].reason), reason);
+            assert_eq!(EpisodeEnd::from_u32(ev[0].detail), how);
+            log.write(&ev[0]).unwrap();
+            assert_eq!(j.stats().operator_ends, 1);
+            assert_eq!(j.stats().violations, 0);
+            // The mark is spent: the next episode runs as usual.
+            for f in [frame(ep + 1, 0, frame::FIRST), frame(ep + 1, 1, 0)] {
+                assert_eq!(
+                    verdict(&step(&mut j, &f, &action(&f, Source::Policy))),
+                    Verdict::Apply
+                );
+            }
+        }
+        log.flush().unwrap();
+        let text = std::fs::read_to_string(dir.join("events.csv")).unwrap();
+        let lines: Vec<_> = text.lines().collect();
+        assert!(
+            lines[1].ends_with(",0,3,episode_end,operator_success,success"),
+            "{text}"
+        );
+        assert!(lines[2].ends_with(",1,3,episode_end,operator_failure,terminated"));
+        assert!(lines[3].ends_with(",2,3,episode_end,operator_reset,truncated"));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_mark_between_frames_ends_the_episode_at_its_next_frame() {
+        let mut j = judge(Mode::Lockstep);
+        let f = frame(1, 4, 0);
+        step(&mut j, &f, &action(&f, Source::Policy));
+        // Teleop sends the answered frame's message again with the request (poll_requests).
+        assert!(
+            j.on_intervention(&operator(&f, intervention::MARK_SUCCESS), 0)
+                .is_none()
+        );
+        let g = frame(1, 5, 0);
+        let c = step(&mut j, &g, &action(&g, Source::Intervention));
+        assert_eq!(verdict(&c), Verdict::Terminate);
+        assert_eq!(Reason::from_u32(c.reason), Reason::OperatorSuccess);
+    }
+
+    #[test]
+    fn a_mark_for_an_ended_episode_a_done_frame_or_a_fresh_one_is_dropped() {
+        use intervention::{MARK_FAILURE, MARK_SUCCESS, RESET};
+        let mut j = judge(Mode::Lockstep);
+        // A late message for episode 1 while episode 2 runs.
+        let f = frame(2, 3, 0);
+        j.on_frame(&f, 0);
+        j.on_intervention(&operator(&frame(1, 9, 0), MARK_FAILURE), 0);
+        let c = j.on_action(&action(&f, Source::Policy), 0).unwrap();
+        assert_eq!(verdict(&c), Verdict::Apply);
+        // The episode ends by itself at this frame: its own end stands.
+        let c = marked(&mut j, &frame(2, 4, frame::DONE | frame::SUCCESS), MARK_FAILURE);
+        assert_eq!(verdict(&c), Verdict::Reset);
+        assert_eq!(
+            kinds(&mut j),
+            [(EventKind::EpisodeEnd, Reason::None)],
+            "the task's success"
+        );
+        // Nothing to label on a FIRST frame: success and failure marks are dropped...
+        let c = marked(&mut j, &frame(3, 0, frame::FIRST), MARK_SUCCESS);
+        assert_eq!(verdict(&c), Verdict::Apply);
+        let g = frame(3, 1, 0);
+        assert_eq!(
+            verdict(&step(&mut j, &g, &action(&g, Source::Policy))),
+            Verdict::Apply
+        );
+        // ...a reset there draws another initial state.
+        let c = marked(&mut j, &frame(4, 0, frame::FIRST), RESET);
+        assert_eq!(verdict(&c), Verdict::Terminate);
+        assert_eq!(Reason::from_u32(c.reason), Reason::OperatorReset);
+        assert_eq!(j.stats().operator_ends, 1);
     }
 
     #[test]
