@@ -127,7 +127,13 @@ impl Plant {
             }
             Some(Verdict::Hold) => self.hold_step()?,
             Some(Verdict::Terminate) => {
-                self.reset(EpisodeEnd::Terminated, Reason::from_u32(c.reason));
+                // A violation, an e-stop or the operator; their success mark counts as one.
+                let reason = Reason::from_u32(c.reason);
+                let end = reason.terminated_as();
+                if end == EpisodeEnd::Success {
+                    self.successes += 1;
+                }
+                self.reset(end, reason);
             }
             Some(Verdict::Reset) => {
                 let end = if self.frame.has(frame::SUCCESS) {
@@ -319,4 +325,46 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
             .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn command(f: &Frame, verdict: Verdict, reason: Reason) -> Command {
+        let mut c = Command::zeroed();
+        c.id = f.id;
+        c.verdict = verdict as u32;
+        c.reason = reason as u32;
+        c.dim = f.act_dim;
+        c
+    }
+
+    #[test]
+    fn the_first_frame_after_a_terminate_reports_who_ended_the_episode() {
+        let mut p = Plant::new(EnvConfig::new(TaskId::PickCube, 5), 1).unwrap();
+        p.reset(EpisodeEnd::None, Reason::None);
+        let cases = [
+            (Reason::OperatorSuccess, EpisodeEnd::Success, 1),
+            (Reason::OperatorFailure, EpisodeEnd::Terminated, 1),
+            (Reason::OperatorReset, EpisodeEnd::Truncated, 1),
+            (Reason::WorkspaceExit, EpisodeEnd::Terminated, 1),
+        ];
+        for (reason, end, successes) in cases {
+            // One step into the episode, then the watchdog ends it.
+            let mut c = command(&p.frame, Verdict::Apply, Reason::None);
+            c.source = Source::Intervention as u32;
+            assert!(p.apply(&c).unwrap());
+            assert_eq!(p.frame.id.step, 1);
+            let episode = p.frame.id.episode;
+            assert!(p.apply(&command(&p.frame, Verdict::Terminate, reason)).unwrap());
+            let f = &p.frame;
+            assert!(f.has(frame::FIRST));
+            assert_eq!(f.id.episode, episode + 1);
+            assert_eq!(EpisodeEnd::from_u32(f.prev_end), end, "{reason:?}");
+            assert_eq!(Reason::from_u32(f.prev_reason), reason);
+            assert_eq!(p.successes, successes, "{reason:?}");
+        }
+        assert_eq!(p.episodes, 5);
+    }
 }
