@@ -7,7 +7,9 @@
 //! actually applied next (the watchdog may refuse an intervention), so the step before an
 //! intervention gets `PRE_INTERVENTION` (the -1 of RLIF / GAINS) exactly. An episode the
 //! watchdog terminates for a safety violation closes its last transition as terminal with
-//! `SAFETY_VIOLATION` (the agent adds the -1).
+//! `SAFETY_VIOLATION` (the agent adds the -1). The operator's marks close it too: a success
+//! mark as a task success (the success reward, terminal), a failure mark as terminal with
+//! no penalty, a reset request as a truncation (bootstrapped).
 //!
 //! The actor never blocks on the learner in real-time mode. In lockstep it may wait for
 //! the learner's weights while the learner is more than `actor.max_update_lag` updates behind
@@ -151,6 +153,30 @@ impl Actor {
         out.push_back(t);
     }
 
+    /// Labels the last transition of an episode the watchdog ended (`Terminate`).
+    fn close(&self, p: &mut TransitionMsg, end: EpisodeEnd, reason: Reason) {
+        match (end, reason) {
+            // The -1 is the agent's, from the flag.
+            (EpisodeEnd::Terminated, r) if r.is_violation() => {
+                p.done = 1;
+                p.flags |= flags::SAFETY_VIOLATION;
+            }
+            // As if the task had reported success at that state (same reward, same rule for
+            // dense rewards, which bootstrap through success).
+            (EpisodeEnd::Success, Reason::OperatorSuccess) => {
+                if !self.dense {
+                    p.reward = self.cfg.success_reward;
+                }
+                p.done = u32::from(!self.dense);
+                p.flags |= flags::SUCCESS;
+            }
+            // A failure, but no safety violation: terminal, the step's own task reward only.
+            (EpisodeEnd::Terminated, Reason::OperatorFailure) => p.done = 1,
+            // A reset request (like a truncation) and an e-stop: not terminal, bootstrapped.
+            _ => {}
+        }
+    }
+
     fn decide(&mut self, f: &Frame) -> Result<[f32; MAX_ACT]> {
         let d = self.policy.act(f.obs(), PolicyMode::Explore)?;
         let mut a = [0.0; MAX_ACT];
@@ -189,13 +215,12 @@ impl Actor {
         let od = f.obs_dim as usize;
         if f.has(frame::FIRST) {
             // The previous episode ended at the watchdog's word: close its last transition.
+            let reason = Reason::from_u32(f.prev_reason);
+            if reason == Reason::OperatorSuccess {
+                self.successes += 1;
+            }
             if let Some(mut p) = self.pending.take() {
-                if EpisodeEnd::from_u32(f.prev_end) == EpisodeEnd::Terminated
-                    && Reason::from_u32(f.prev_reason).is_violation()
-                {
-                    p.done = 1;
-                    p.flags |= flags::SAFETY_VIOLATION;
-                }
+                self.close(&mut p, EpisodeEnd::from_u32(f.prev_end), reason);
                 self.emit(p, out);
             }
             self.episodes += 1;
@@ -494,6 +519,67 @@ mod tests {
         assert_ne!(t.flags & flags::SAFETY_VIOLATION, 0);
         assert_eq!(t.next_obs[0], 1.0);
         assert!(out.is_empty());
+    }
+
+    /// Episode `ep` of two steps (the second the operator's), ended by the watchdog with
+    /// `reason`: the transition the next episode's first frame closes.
+    fn ended_by(a: &mut Actor, ep: u64, reason: Reason) -> TransitionMsg {
+        let mut out = VecDeque::new();
+        for f in [
+            frame(ep, 0, frame::FIRST, Source::None),
+            frame(ep, 1, 0, Source::Policy),
+            frame(ep, 2, 0, Source::Intervention),
+        ] {
+            a.on_frame(&f, None, &mut out).unwrap();
+        }
+        out.clear();
+        let mut next = frame(ep + 1, 0, frame::FIRST, Source::None);
+        next.prev_end = reason.terminated_as() as u32;
+        next.prev_reason = reason as u32;
+        a.on_frame(&next, None, &mut out).unwrap();
+        assert_eq!(out.len(), 1, "{reason:?}");
+        let t = out.pop_front().unwrap();
+        assert_eq!((t.obs[0], t.next_obs[0]), (1.0, 2.0), "the last step");
+        t
+    }
+
+    #[test]
+    fn operator_marks_and_reset_close_the_last_transition() {
+        let mut a = actor();
+        let t = ended_by(&mut a, 0, Reason::OperatorSuccess);
+        assert_eq!(t.reward, a.cfg.success_reward);
+        assert_eq!(t.reward, 10.0);
+        assert_eq!(t.done, 1);
+        assert_ne!(t.flags & flags::SUCCESS, 0);
+        assert_eq!(t.flags & flags::SAFETY_VIOLATION, 0);
+        assert_eq!(a.successes, 1);
+
+        let t = ended_by(&mut a, 2, Reason::OperatorFailure);
+        assert_eq!((t.reward, t.done), (0.0, 1));
+        assert_eq!(t.flags & (flags::SUCCESS | flags::SAFETY_VIOLATION), 0);
+
+        let t = ended_by(&mut a, 4, Reason::OperatorReset);
+        assert_eq!((t.reward, t.done), (0.0, 0), "bootstrapped like a truncation");
+        assert_eq!(t.flags & (flags::SUCCESS | flags::SAFETY_VIOLATION), 0);
+        assert_eq!(a.successes, 1);
+        // The last step was the operator's: still labelled as such.
+        assert_ne!(t.flags & flags::INTERVENTION, 0);
+    }
+
+    #[test]
+    fn with_dense_rewards_an_operator_success_bootstraps_like_the_tasks() {
+        let cfg = AgentConfig {
+            obs_dim: 4,
+            act_dim: 2,
+            gripper_actions: 2,
+            hidden: 16,
+            ..AgentConfig::default()
+        };
+        let mut a = Actor::new(cfg, true, 7).unwrap();
+        let t = ended_by(&mut a, 0, Reason::OperatorSuccess);
+        assert_eq!((t.reward, t.done), (0.0, 0));
+        assert_ne!(t.flags & flags::SUCCESS, 0);
+        assert_eq!(a.successes, 1);
     }
 
     #[test]
