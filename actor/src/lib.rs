@@ -559,7 +559,11 @@ mod tests {
         assert_eq!(t.flags & (flags::SUCCESS | flags::SAFETY_VIOLATION), 0);
 
         let t = ended_by(&mut a, 4, Reason::OperatorReset);
-        assert_eq!((t.reward, t.done), (0.0, 0), "bootstrapped like a truncation");
+        assert_eq!(
+            (t.reward, t.done),
+            (0.0, 0),
+            "bootstrapped like a truncation"
+        );
         assert_eq!(t.flags & (flags::SUCCESS | flags::SAFETY_VIOLATION), 0);
         assert_eq!(a.successes, 1);
         // The last step was the operator's: still labelled as such.

@@ -357,7 +357,10 @@ mod tests {
             assert!(p.apply(&c).unwrap());
             assert_eq!(p.frame.id.step, 1);
             let episode = p.frame.id.episode;
-            assert!(p.apply(&command(&p.frame, Verdict::Terminate, reason)).unwrap());
+            assert!(
+                p.apply(&command(&p.frame, Verdict::Terminate, reason))
+                    .unwrap()
+            );
             let f = &p.frame;
             assert!(f.has(frame::FIRST));
             assert_eq!(f.id.episode, episode + 1);

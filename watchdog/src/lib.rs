@@ -805,8 +805,8 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> anyhow::Result<()> {
 mod tests {
     use super::*;
     use iceoryx2::prelude::local;
-    use shm_schema::config::RunConfig;
     use shm_schema::Bus;
+    use shm_schema::config::RunConfig;
     use std::sync::Arc;
     use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
@@ -1149,7 +1149,11 @@ mod tests {
         use intervention::{MARK_FAILURE, MARK_SUCCESS, RESET};
         let cases = [
             (MARK_SUCCESS, Reason::OperatorSuccess, EpisodeEnd::Success),
-            (MARK_FAILURE, Reason::OperatorFailure, EpisodeEnd::Terminated),
+            (
+                MARK_FAILURE,
+                Reason::OperatorFailure,
+                EpisodeEnd::Terminated,
+            ),
             (RESET, Reason::OperatorReset, EpisodeEnd::Truncated),
             // Both marks at once: the failure stands.
             (
@@ -1226,7 +1230,11 @@ mod tests {
         let c = j.on_action(&action(&f, Source::Policy), 0).unwrap();
         assert_eq!(verdict(&c), Verdict::Apply);
         // The episode ends by itself at this frame: its own end stands.
-        let c = marked(&mut j, &frame(2, 4, frame::DONE | frame::SUCCESS), MARK_FAILURE);
+        let c = marked(
+            &mut j,
+            &frame(2, 4, frame::DONE | frame::SUCCESS),
+            MARK_FAILURE,
+        );
         assert_eq!(verdict(&c), Verdict::Reset);
         assert_eq!(
             kinds(&mut j),
