@@ -8,6 +8,7 @@
 //! refused segment shows up as a frame whose applied source is not the intervention, and
 //! the operator lets go.
 
+pub mod gamepad;
 pub mod operator;
 pub mod stats;
 
@@ -135,9 +136,12 @@ impl Operator for NoOperator {
 /// modules; simulated ones from their presets, seeded by the run's seed.
 pub fn operator_from_config(ctx: &RoleCtx) -> Result<Box<dyn Operator>> {
     let t = &ctx.cfg.teleop;
+    // Checked whatever the operator, so a typo in the file never waits for the device.
+    let pad = gamepad::PadSettings::from_config(t)?;
     Ok(match t.operator.as_str() {
         "rule" => Box::new(NoProgressRule::new(t.patience, t.hold)),
         "none" => Box::new(NoOperator),
+        "gamepad" => gamepad_operator(ctx, pad)?,
         name if name.starts_with("sim-") => {
             let task: TaskId = ctx.cfg.run.task.parse().map_err(anyhow::Error::msg)?;
             let preset: operator::Preset = name.parse()?;
@@ -149,10 +153,29 @@ pub fn operator_from_config(ctx: &RoleCtx) -> Result<Box<dyn Operator>> {
             ))
         }
         other => bail!(
-            "unknown operator {other:?} (rule | none | sim-ideal | sim-consistent | \
+            "unknown operator {other:?} (rule | none | gamepad | sim-ideal | sim-consistent | \
              sim-inconsistent)"
         ),
     })
+}
+
+/// The gamepad needs gilrs, which is behind the `gamepad` feature (libudev on Linux).
+#[cfg(feature = "gamepad")]
+fn gamepad_operator(ctx: &RoleCtx, pad: gamepad::PadSettings) -> Result<Box<dyn Operator>> {
+    let task: TaskId = ctx.cfg.run.task.parse().map_err(anyhow::Error::msg)?;
+    let spec = *simhost::task::build(task)?.1.spec();
+    let mapper = gamepad::GamepadMapper::new(pad, &spec.action)?;
+    Ok(Box::new(gamepad::GamepadOperator::open(mapper)?))
+}
+
+#[cfg(not(feature = "gamepad"))]
+fn gamepad_operator(_ctx: &RoleCtx, _pad: gamepad::PadSettings) -> Result<Box<dyn Operator>> {
+    bail!(
+        "operator \"gamepad\" is not in this build: rebuild with the `gamepad` feature, \
+         `cargo build --release --workspace --bins --features teleop/gamepad` (or \
+         `GAINS_FEATURES=teleop/gamepad scripts/gains ...`); on Linux gilrs needs libudev \
+         (`apt-get install libudev-dev pkg-config`)"
+    )
 }
 
 /// `<run>/operator.csv`: what the operator did and what became of it, one row per event
