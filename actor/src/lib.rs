@@ -178,6 +178,9 @@ impl Actor {
     }
 
     fn decide(&mut self, f: &Frame) -> Result<[f32; MAX_ACT]> {
+        if f.has(frame::FIRST) {
+            self.policy.new_episode();
+        }
         let d = self.policy.act(f.obs(), PolicyMode::Explore)?;
         let mut a = [0.0; MAX_ACT];
         write_env_action(&d, &mut a, self.n_cont);

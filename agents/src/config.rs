@@ -184,6 +184,11 @@ pub struct AgentConfig {
     /// may never show the critic what a grasp is worth (the gripper takes ~3 steps to close).
     /// Not in the paper's table. Default 1: holding 5 steps was not better on Pick-Cube.
     pub gripper_explore_hold: u32,
+    /// Decisions keep the previous discrete action unless another one's Q is higher by this
+    /// much: hysteresis against a gripper that chatters where the critic's two values are
+    /// close (HIL-SERL's gripper critic has a "stay" action for the same reason). 0 = plain
+    /// argmax. Not in the paper's table.
+    pub gripper_margin: f32,
     /// Observation normalisation `(obs - obs_shift) * obs_scale`, applied by the learner and
     /// the policy alike; empty = raw observations. The in-process trainer fits it to the
     /// warm-up transitions. Not in the paper.
@@ -224,6 +229,7 @@ impl Default for AgentConfig {
             gripper_change_penalty: 0.05,
             gripper_epsilon: 0.1,
             gripper_explore_hold: 1,
+            gripper_margin: 0.0,
             obs_shift: Vec::new(),
             obs_scale: Vec::new(),
             online_capacity: 1_000_000,
@@ -349,6 +355,9 @@ impl AgentConfig {
         }
         if self.gripper_explore_hold == 0 {
             return bad("gripper_explore_hold must be at least 1");
+        }
+        if !(self.gripper_margin.is_finite() && self.gripper_margin >= 0.0) {
+            return bad("gripper_margin must be finite and >= 0");
         }
         if self.gripper_actions == 1 {
             return bad("gripper_actions must be 0 (none) or at least 2");

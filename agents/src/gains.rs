@@ -1189,6 +1189,9 @@ pub struct Policy {
     nobs: Vec<f32>,
     /// The random discrete action being held while exploring, and for how many more steps.
     held_grip: Option<(u32, u32)>,
+    grip_margin: f32,
+    /// The discrete action of the previous decision in this episode.
+    last_grip: Option<u32>,
 }
 
 impl Policy {
@@ -1233,6 +1236,8 @@ impl Policy {
             obs_scale: cfg.obs_scale.clone(),
             nobs: vec![0.0; o],
             held_grip: None,
+            grip_margin: cfg.gripper_margin,
+            last_grip: None,
             w,
         })
     }
@@ -1353,6 +1358,7 @@ impl Policy {
                 }
             }
         }
+        self.last_grip = gripper;
         if mode == Mode::Eval {
             let action = self.head[..a].iter().map(|m| m.tanh()).collect();
             return Ok(Decision { action, gripper });
@@ -1419,7 +1425,17 @@ impl Policy {
     fn gripper(&mut self, obs: &[f32]) -> Option<u32> {
         let g = self.w.grip.as_ref()?;
         g.forward(obs, 1, &mut self.scratch, &mut self.grip_q);
-        Some(argmax(&self.grip_q) as u32)
+        let best = argmax(&self.grip_q);
+        Some(match self.last_grip {
+            Some(l) if self.grip_q[best] - self.grip_q[l as usize] < self.grip_margin => l,
+            _ => best as u32,
+        })
+    }
+
+    /// Forget the previous decision (call at every episode start).
+    pub fn new_episode(&mut self) {
+        self.last_grip = None;
+        self.held_grip = None;
     }
 
     /// Scores the given candidate actions (rows of `actions`) as exploration would:

@@ -795,3 +795,40 @@ fn load_flat_swaps_weights_in_place_like_a_new_policy() {
     assert!(err.is_err());
     assert_eq!(p.act(&obs, Mode::Eval).unwrap(), after);
 }
+
+#[test]
+fn gripper_margin_keeps_the_previous_discrete_action_until_another_is_clearly_better() {
+    let base = small(Method::Gains);
+    let agent = Agent::new(&base).unwrap();
+    // Two observations on which the (random) gripper critic prefers different actions.
+    let mut p = crate::Policy::new(&base, agent.weights().unwrap(), 5).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let mut pick = |want: u32, p: &mut crate::Policy| loop {
+        let o: Vec<f32> = (0..base.obs_dim)
+            .map(|_| rng.random_range(-3.0..3.0))
+            .collect();
+        if p.act(&o, Mode::Eval).unwrap().gripper == Some(want) {
+            return o;
+        }
+    };
+    let (o0, o1) = (pick(0, &mut p), pick(1, &mut p));
+    let run = |margin: f32| {
+        let cfg = AgentConfig {
+            gripper_margin: margin,
+            ..base.clone()
+        };
+        let mut p = crate::Policy::new(&cfg, agent.weights().unwrap(), 5).unwrap();
+        let mut g: Vec<u32> = (0..6)
+            .map(|i| {
+                let o = if i % 2 == 0 { &o0 } else { &o1 };
+                p.act(o, Mode::Eval).unwrap().gripper.unwrap()
+            })
+            .collect();
+        // A new episode forgets the previous decision.
+        p.new_episode();
+        g.push(p.act(&o1, Mode::Eval).unwrap().gripper.unwrap());
+        g
+    };
+    assert_eq!(run(0.0), vec![0, 1, 0, 1, 0, 1, 1]);
+    assert_eq!(run(1e9), vec![0, 0, 0, 0, 0, 0, 1]);
+}

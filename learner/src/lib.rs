@@ -145,6 +145,19 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
             .map_or(u64::MAX, |k| (k + 1) * lc.snapshot_every_steps)
     };
     let mut next_snapshot = next_multiple(learner.agent.counters().env_steps);
+    // The policy at every `snapshot_every_steps` environment steps, for the learning curve.
+    let snapshot = |learner: &Learner, next: &mut u64| -> Result<()> {
+        let env_steps = learner.agent.counters().env_steps;
+        if env_steps >= *next {
+            let p = ctx
+                .run_dir
+                .join("checkpoints")
+                .join(format!("step_{env_steps:08}.safetensors"));
+            learner.agent.save(&p)?;
+            *next = next_multiple(env_steps);
+        }
+        Ok(())
+    };
     let (mut rate_t, mut rate_u, mut rate) = (Instant::now(), last_publish, 0.0f64);
     while !ctx.stopping() {
         while let Some(t) = inbox.receive()? {
@@ -204,16 +217,7 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
             publish(&learner)?;
             last_publish = u;
         }
-        let env_steps = learner.agent.counters().env_steps;
-        if lc.snapshot_every_steps > 0 && env_steps >= next_snapshot {
-            // The policy at this many environment steps, for the learning curve.
-            let p = ctx
-                .run_dir
-                .join("checkpoints")
-                .join(format!("step_{env_steps:08}.safetensors"));
-            learner.agent.save(&p)?;
-            next_snapshot = next_multiple(env_steps);
-        }
+        snapshot(&learner, &mut next_snapshot)?;
         if u >= last_ckpt + lc.checkpoint_every.max(1) {
             learner.checkpoint()?;
             metrics.flush()?;
@@ -243,6 +247,7 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
         store(&mut learner, &t)?;
         received += 1;
     }
+    snapshot(&learner, &mut next_snapshot)?;
     learner.checkpoint()?;
     publish(&learner)?;
     metrics.flush()?;

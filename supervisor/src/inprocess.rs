@@ -291,6 +291,7 @@ fn evaluate_with(
     let n_cont = env.spec().action.continuous.len();
     for _ in 0..trials {
         let mut obs = env.reset().to_vec();
+        policy.new_episode();
         let (mut max_dense, mut changes, mut last_grip) = (f32::MIN, 0u32, None);
         loop {
             let d = policy.act(&obs, Mode::Eval)?;
@@ -401,6 +402,7 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
     let mut obs_stats = ObsStats::default();
     while steps < opt.steps {
         let mut obs = env.reset().to_vec();
+        policy.new_episode();
         episodes += 1;
         let (mut best, mut since_best, mut segments, mut hold_left) = (f32::MIN, 0u32, 0u32, 0u32);
         let mut last_discrete = 0.0f32;
