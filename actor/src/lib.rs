@@ -13,6 +13,11 @@
 //! the learner's weights while the learner is more than `actor.max_update_lag` updates behind
 //! `utd × transitions` (0 disables it), so a lockstep run's update-to-data ratio does not
 //! depend on machine speed.
+//!
+//! Real time: teleop answers the same frame in parallel, so the actor waits for the
+//! operator's message for this frame up to 40 % of the watchdog's deadline before it
+//! acts without it (otherwise it would nearly always act first and no intervention would
+//! ever reach the plant).
 
 use std::collections::VecDeque;
 use std::time::Duration;
@@ -307,6 +312,15 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     let learner = bus.notifier(Role::Learner)?;
     let mut hb = HeartbeatSender::new(&bus, Role::Actor, rc.run_id)?;
     let lockstep = rc.mode == Mode::Lockstep;
+    // The watchdog's deadline (its default: half the 10 Hz control period); see the module
+    // comment.
+    let deadline_ms = match ctx.cfg.watchdog.deadline_ms {
+        0 => 50,
+        d => d,
+    };
+    let iv_grace = Duration::from_millis(deadline_ms) * 2 / 5;
+    // When the current frame was first seen (real time: the grace counts from here).
+    let mut frame_seen: Option<(shm_schema::StepId, std::time::Instant)> = None;
     let swap = ctx.cfg.actor.weight_swap;
     let (utd, warmup, lag) = (
         u64::from(ctx.cfg.learner.utd),
@@ -375,6 +389,15 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
             let repeat = answered.is_some_and(|a| a.same_step(&f.id));
             // Lockstep: the operator's state for this very frame must be in.
             let iv_ready = iv.is_some_and(|i| i.id.same_step(&f.id));
+            let seen = match frame_seen {
+                Some((id, t)) if id.same_step(&f.id) => t,
+                _ => {
+                    let now = std::time::Instant::now();
+                    frame_seen = Some((f.id, now));
+                    now
+                }
+            };
+            let waited = !lockstep && seen.elapsed() >= iv_grace;
             let behind = lockstep
                 && lag > 0
                 && actor.transitions_made() > warmup
@@ -382,7 +405,7 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
             if !repeat && !behind {
                 actor.precompute(&f)?;
             }
-            if (repeat || !lockstep || iv_ready) && !behind {
+            if (repeat || iv_ready || waited) && !behind {
                 let swaps = actor.weight_swaps;
                 let m = actor.on_frame(&f, iv.as_ref(), &mut outbox)?;
                 // `WeightSwap::Episode` swaps the staged (newest offered) version here.
@@ -398,7 +421,11 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
         }
         fill_counters(hb.counters(), &actor, sent, waits);
         hb.tick()?;
-        if !acted && outbox.is_empty() {
+        if !acted && frame.is_some() && !lockstep {
+            // Waiting for the operator's message (teleop wakes us when it sends).
+            let left = frame_seen.map_or(iv_grace, |(_, t)| iv_grace.saturating_sub(t.elapsed()));
+            shm_schema::wait(&wake, left.max(Duration::from_micros(200)))?;
+        } else if !acted && outbox.is_empty() {
             shm_schema::wait(&wake, Duration::from_millis(50))?;
         } else if !acted {
             // Undelivered transitions: retry soon, without spinning.
