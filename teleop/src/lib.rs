@@ -5,9 +5,10 @@
 //! Operators: the simple rule "the expert takes over when there is no progress", simulated
 //! people ([`operator`]: a trigger, a reaction delay drawn per event and a release rule),
 //! the keyboard and the gamepad. The segment limit N_interv is the watchdog's to enforce: a
-//! refused segment shows up as a frame whose applied source is not the intervention, and
-//! the operator lets go.
+//! refused segment shows up as a frame whose applied source is not the intervention (in
+//! real time together with the watchdog's `SegmentRefused` event), and the operator lets go.
 
+pub mod keyboard;
 pub mod operator;
 pub mod stats;
 
@@ -22,19 +23,20 @@ use simhost::TaskId;
 use simhost::task::Task;
 
 /// What an operator's screen shows (devices draw it; simulated operators ignore it).
-#[derive(Clone, Copy, Debug, Default)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Status {
     pub episode: u64,
     pub step: u32,
     pub episode_len: u32,
     /// Source applied at the newest frame (a `Source` code).
     pub in_control: u32,
-    /// The operator wants control but the watchdog refused the segment.
+    /// The watchdog refused the operator's newest segment (until the next press or
+    /// episode).
     pub refused: bool,
     pub segments: u32,
     pub n_interv: u32,
-    /// The newest safety-relevant event from the watchdog: (kind, reason, step).
-    pub last_event: Option<(u32, u32, u32)>,
+    /// The newest safety-relevant event from the watchdog: (kind, reason, episode, step).
+    pub last_event: Option<(u32, u32, u64, u32)>,
     pub e_stopped: bool,
 }
 
@@ -52,6 +54,9 @@ pub trait Operator: Send {
     fn device_action(&mut self, _frame: &Frame, _out: &mut [f32]) -> bool {
         false
     }
+    /// The watchdog refused the segment this operator just started (before the next
+    /// `decide`); an operator that does not judge the frames itself lets go here.
+    fn on_refused(&mut self) {}
     /// The state to show the person (called after every frame and every event).
     fn show(&mut self, _status: &Status) {}
     /// True when the loop must come back soon without a frame (a device whose keys must be
@@ -148,9 +153,17 @@ pub fn operator_from_config(ctx: &RoleCtx) -> Result<Box<dyn Operator>> {
                 ctx.cfg.run.seed,
             ))
         }
+        "keyboard" => {
+            let task: TaskId = ctx.cfg.run.task.parse().map_err(anyhow::Error::msg)?;
+            Box::new(keyboard::KeyboardOperator::new(
+                simhost::task::build(task)?.1.spec(),
+                t.device_gain,
+                t.action_source == "device",
+            )?)
+        }
         other => bail!(
             "unknown operator {other:?} (rule | none | sim-ideal | sim-consistent | \
-             sim-inconsistent)"
+             sim-inconsistent | keyboard)"
         ),
     })
 }
@@ -192,9 +205,12 @@ pub struct Teleop {
     msg: Intervention,
     expert: [f32; MAX_ACT],
     segments: u32,
-    /// The operator was in control at the previous frame and no frame has confirmed or
-    /// refused it yet.
+    /// A press that no frame has confirmed or refused yet.
     pending: bool,
+    /// Real time: the actor waits only so long for this message, so a frame applied
+    /// without it is a refusal only when the watchdog said so (`SegmentRefused`).
+    realtime: bool,
+    refusal_seen: bool,
     status: Status,
     log: Option<OperatorLog>,
     pub intervention_steps: u64,
@@ -213,6 +229,8 @@ impl Teleop {
             expert: [0.0; MAX_ACT],
             segments: 0,
             pending: false,
+            realtime: false,
+            refusal_seen: false,
             status: Status::default(),
             log: None,
             intervention_steps: 0,
@@ -225,6 +243,12 @@ impl Teleop {
     /// device gives none).
     pub fn with_device_source(mut self, on: bool) -> Self {
         self.device_source = on;
+        self
+    }
+
+    /// Real-time mode (see `realtime`).
+    pub fn with_realtime(mut self, on: bool) -> Self {
+        self.realtime = on;
         self
     }
 
@@ -257,18 +281,23 @@ impl Teleop {
         if first {
             self.segments = 0;
             self.status.refused = false;
+            self.pending = false;
         }
-        // The applied source of this frame answers the previous frame's message.
-        if self.pending && !first {
+        // The applied source of this frame answers the message of an unconfirmed press.
+        if self.pending {
             if f.applied_source == Source::Intervention as u32 {
+                self.pending = false;
                 self.log(f, "applied", self.segments);
-            } else {
+            } else if self.refusal_seen || !self.realtime {
+                self.pending = false;
                 self.refused += 1;
                 self.status.refused = true;
                 self.log(f, "refused", self.segments);
+                self.operator.on_refused();
             }
+            // Else (real time, no word from the watchdog): the message came too late for
+            // this step, or the step was held; a later frame answers.
         }
-        self.pending = false;
         let was = self.msg.active != 0 && !first;
         let dim = f.act_dim as usize;
         self.task.expert(f.obs(), &mut self.expert[..dim]);
@@ -277,9 +306,10 @@ impl Teleop {
             self.segments += 1;
             self.status.refused = false;
             self.pending = true;
+            self.refusal_seen = false;
             self.log(f, "press", self.segments);
         } else if !active && was {
-            self.status.refused = false;
+            self.pending = false;
             self.log(f, "release", self.segments);
         }
         self.msg.id = f.id;
@@ -338,7 +368,10 @@ impl Teleop {
             EventKind::HeartbeatLost,
         ];
         if safety.iter().any(|k| *k as u32 == kind) {
-            self.status.last_event = Some((kind, e.reason, e.id.step));
+            self.status.last_event = Some((kind, e.reason, e.id.episode, e.id.step));
+        }
+        if kind == EventKind::SegmentRefused as u32 {
+            self.refusal_seen = true;
         }
         if kind == EventKind::EStop as u32 {
             self.status.e_stopped = true;
@@ -362,6 +395,7 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     let log = OperatorLog::create(&ctx.run_dir.join("operator.csv"))?;
     let mut teleop = Teleop::new(task, operator)?
         .with_device_source(device_source)
+        .with_realtime(ctx.cfg.run.mode == shm_schema::config::Mode::Realtime)
         .with_log(log);
     let bus = ctx.bus::<S>()?;
     let frames = bus.subscriber::<Frame>(Channel::Frame)?;
@@ -487,5 +521,75 @@ mod tests {
         let again = *t.on_frame(&f);
         assert_eq!(again.action, m.action);
         assert_eq!(t.steps, 3);
+    }
+
+    /// Stays in control until the watchdog refuses it.
+    struct Presser {
+        on: bool,
+    }
+    impl Operator for Presser {
+        fn decide(&mut self, _f: &Frame, _expert: &[f32]) -> bool {
+            self.on
+        }
+        fn on_refused(&mut self) {
+            self.on = false;
+        }
+    }
+
+    /// A Pick-Cube frame at `step` with `src` applied.
+    fn pick_frame(env: &simhost::Env, step: u32, src: Source) -> Frame {
+        let mut f = Frame::zeroed();
+        f.obs_dim = env.spec().obs_dim() as u32;
+        f.act_dim = env.spec().action.dim() as u32;
+        f.obs[..f.obs_dim as usize].copy_from_slice(env.obs());
+        f.flags = if step == 0 { frame::FIRST } else { 0 };
+        f.id.step = step;
+        f.applied_source = src as u32;
+        f.n_interv = 1;
+        f
+    }
+
+    fn refused_event() -> Event {
+        let mut e = Event::zeroed();
+        e.kind = EventKind::SegmentRefused as u32;
+        e.reason = shm_schema::Reason::SegmentLimit as u32;
+        e
+    }
+
+    #[test]
+    fn real_time_waits_for_the_watchdog_before_calling_a_press_refused() {
+        let mut env = simhost::Env::new(simhost::EnvConfig::new(TaskId::PickCube, 3)).unwrap();
+        env.reset();
+        let op = || Box::new(Presser { on: true });
+        // Real time: a frame applied without the intervention is not yet a refusal (the
+        // message may have come too late for that step) ...
+        let mut t = Teleop::new(TaskId::PickCube, op())
+            .unwrap()
+            .with_realtime(true);
+        assert_eq!(t.on_frame(&pick_frame(&env, 0, Source::None)).active, 1);
+        assert_eq!(t.on_frame(&pick_frame(&env, 1, Source::Policy)).active, 1);
+        assert_eq!(t.refused, 0);
+        // ... until the watchdog says so.
+        t.on_event(&refused_event());
+        assert_eq!(t.on_frame(&pick_frame(&env, 2, Source::Policy)).active, 0);
+        assert_eq!(t.refused, 1);
+        assert!(t.status().refused);
+        // A late first step, then applied: no refusal.
+        let mut t = Teleop::new(TaskId::PickCube, op())
+            .unwrap()
+            .with_realtime(true);
+        t.on_frame(&pick_frame(&env, 0, Source::None));
+        t.on_frame(&pick_frame(&env, 1, Source::Policy));
+        assert_eq!(
+            t.on_frame(&pick_frame(&env, 2, Source::Intervention))
+                .active,
+            1
+        );
+        assert_eq!(t.refused, 0);
+        // Lockstep: the actor waited for the message, so the frame alone tells.
+        let mut t = Teleop::new(TaskId::PickCube, op()).unwrap();
+        t.on_frame(&pick_frame(&env, 0, Source::None));
+        assert_eq!(t.on_frame(&pick_frame(&env, 1, Source::Policy)).active, 0);
+        assert_eq!(t.refused, 1);
     }
 }
