@@ -168,7 +168,7 @@ fn supervised(cfg: RunConfig, dir: &Path, skip: u64) -> Result<(f64, u64, f64)> 
         run_dir: dir.to_path_buf(),
         cfg,
         bin_dir: launch::bin_dir()?,
-        verbose: false,
+        progress: launch::Progress::Off,
         stop: Arc::new(AtomicBool::new(false)),
         on_tick: Some(Box::new(move |beats, _| {
             if let Some(h) = beats.get(Role::Simhost) {

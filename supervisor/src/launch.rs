@@ -121,13 +121,21 @@ pub struct RunSummary {
 /// A supervision-tick callback: the latest heartbeats, and the pid of each role's process.
 pub type TickFn = dyn FnMut(&Beats, &mut dyn FnMut(Role) -> Option<u32>);
 
+/// Where the supervisor's live progress lines go.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Progress {
+    Off,
+    Terminal,
+    /// `logs/supervisor.log` only: a keyboard operator's screen owns the terminal.
+    Log,
+}
+
 /// Options of one supervised run.
 pub struct Supervise {
     pub run_dir: PathBuf,
     pub cfg: RunConfig,
     pub bin_dir: PathBuf,
-    /// Print progress lines.
-    pub verbose: bool,
+    pub progress: Progress,
     /// Set by Ctrl-C (or a test) to stop the run.
     pub stop: Arc<AtomicBool>,
     /// Called on every supervision tick (tests kill processes from here).
@@ -145,6 +153,8 @@ fn spawn(bin_dir: &Path, run_dir: &Path, role: Role, nice: i32) -> Result<Child>
     let mut cmd = Command::new(&bin);
     cmd.arg("--run")
         .arg(run_dir)
+        // Whom a keyboard operator's quit key signals (raw mode turns Ctrl-C into a key).
+        .env("GAINS_SUPERVISOR_PID", std::process::id().to_string())
         .stdin(Stdio::null())
         .stdout(out.try_clone()?)
         .stderr(out);
@@ -206,10 +216,12 @@ fn stop_ladder(procs: &mut [Proc]) {
 /// Runs a whole training run to `cfg.run.steps` environment steps (or until stopped).
 pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
     let cleaned = shm_schema::clean_stale()?;
-    if cleaned > 0 && s.verbose {
-        println!("cleaned the shared memory of {cleaned} dead node(s) from an earlier run");
-    }
     std::fs::create_dir_all(s.run_dir.join("logs"))?;
+    if cleaned > 0 {
+        s.say(&format!(
+            "cleaned the shared memory of {cleaned} dead node(s) from an earlier run"
+        ));
+    }
     std::fs::write(s.run_dir.join("config.toml"), s.cfg.to_toml())?;
     for r in START_ORDER {
         role_binary(&s.bin_dir, r)?;
@@ -273,7 +285,7 @@ pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
                         p.restarts.len()
                     ),
                 );
-                if s.verbose {
+                if s.progress == Progress::Terminal {
                     eprintln!("gains: {} exited ({status})", p.role.name());
                 }
                 if p.restarts.len() as u32 >= sc.max_restarts {
@@ -306,9 +318,9 @@ pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
             cb(&beats, &mut pid_of);
         }
         let steps = beats.counter(Role::Actor, 0);
-        if s.verbose && last_print.elapsed() >= Duration::from_secs(2) {
+        if s.progress != Progress::Off && last_print.elapsed() >= Duration::from_secs(2) {
             last_print = Instant::now();
-            print_progress(&beats, t0.elapsed().as_secs_f64());
+            s.say(&progress_line(&beats, t0.elapsed().as_secs_f64()));
         }
         if steps >= s.cfg.run.steps {
             stopped_because = "steps reached".into();
@@ -373,10 +385,20 @@ fn tracing_line(run_dir: &Path, msg: &str) {
     }
 }
 
-pub fn print_progress(b: &Beats, wall_s: f64) {
+impl Supervise {
+    fn say(&self, line: &str) {
+        match self.progress {
+            Progress::Off => {}
+            Progress::Terminal => println!("{line}"),
+            Progress::Log => tracing_line(&self.run_dir, line),
+        }
+    }
+}
+
+pub fn progress_line(b: &Beats, wall_s: f64) -> String {
     let steps = b.counter(Role::Actor, 0);
     let eps = b.counter(Role::Actor, 6);
-    println!(
+    format!(
         "{:>7.1} s  steps {:>6}  episodes {:>4}  success {:>5.1} %  intervention {:>5.1} %  \
          updates {:>6} ({:>5.1}/s)  weights v{}  violations {}",
         wall_s,
@@ -388,7 +410,7 @@ pub fn print_progress(b: &Beats, wall_s: f64) {
         b.counter(Role::Learner, 2) as f64 / 100.0,
         b.counter(Role::Actor, 3),
         b.counter(Role::Watchdog, 2),
-    );
+    )
 }
 
 /// `gains status`: the live processes of a run, their counters, rates and weight versions.

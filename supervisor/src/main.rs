@@ -174,6 +174,8 @@ struct TrainArgs {
     reward: Option<RewardArg>,
     #[arg(long, value_enum)]
     operator: Option<OperatorArg>,
+    /// lockstep (the default) or realtime (the default, and the only mode, for --operator
+    /// keyboard).
     #[arg(long, value_enum)]
     mode: Option<ModeArg>,
     #[arg(long)]
@@ -413,6 +415,17 @@ fn resolve_config(a: &TrainArgs) -> Result<(shm_schema::config::RunConfig, PathB
     if let Some(o) = a.operator {
         cfg.teleop.operator = o.name();
     }
+    if cfg.teleop.operator == "keyboard" {
+        // A person cannot keep pace with lockstep (the plant would wait for every key).
+        match a.mode {
+            None => cfg.run.mode = Mode::Realtime,
+            Some(ModeArg::Lockstep) => anyhow::bail!(
+                "--operator keyboard runs in real time: use --mode realtime (the default for \
+                 the keyboard), not --mode lockstep"
+            ),
+            Some(ModeArg::Realtime) => {}
+        }
+    }
     if let Some(p) = a.patience {
         cfg.teleop.patience = p;
     }
@@ -460,6 +473,10 @@ fn resolve_config(a: &TrainArgs) -> Result<(shm_schema::config::RunConfig, PathB
 /// `gains train`: the five processes under the supervisor, then an evaluation.
 fn train(a: TrainArgs) -> Result<()> {
     let (cfg, out) = resolve_config(&a)?;
+    // The keyboard operator draws on this terminal; it is put back as it was when the run
+    // ends, even if the teleop was killed outright in raw mode.
+    let keyboard = cfg.teleop.operator == "keyboard";
+    let terminal = keyboard.then(TerminalGuard::take).transpose()?;
     if out.join("checkpoints").exists() || out.join("buffers").exists() {
         // A fresh run: stale buffers or weights from an earlier run would mix in.
         let _ = std::fs::remove_dir_all(out.join("buffers"));
@@ -489,10 +506,19 @@ fn train(a: TrainArgs) -> Result<()> {
         run_dir: out.clone(),
         cfg,
         bin_dir: launch::bin_dir()?,
-        verbose: !a.quiet,
+        progress: if a.quiet {
+            launch::Progress::Off
+        } else if keyboard {
+            launch::Progress::Log
+        } else {
+            launch::Progress::Terminal
+        },
         stop,
         on_tick: None,
-    })?;
+    });
+    // Before anything more is printed (restoring also puts the cursor back where it was).
+    drop(terminal);
+    let summary = summary?;
     println!(
         "trained: {} env steps, {} episodes ({} successes), intervention ratio {:.3}, {} updates, \
          transitions sent {} / received {}, violations {}, vetoes {}, refused segments {}, {:.0} s",
@@ -524,6 +550,49 @@ fn train(a: TrainArgs) -> Result<()> {
         println!("{}", serde_json::to_string(&report)?);
     }
     Ok(())
+}
+
+/// The terminal's settings before a run with the keyboard operator, restored on drop.
+struct TerminalGuard {
+    tty: std::fs::File,
+    saved: libc::termios,
+}
+
+impl TerminalGuard {
+    fn take() -> Result<Self> {
+        use std::os::fd::AsRawFd;
+        let tty = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .open("/dev/tty")
+            .map_err(|e| {
+                anyhow::anyhow!(
+                    "--operator keyboard needs a terminal, and /dev/tty cannot be opened ({e}): \
+                     run gains in a terminal, over `ssh -t`, or inside tmux"
+                )
+            })?;
+        // SAFETY: termios is plain data; tcgetattr fills it or fails.
+        let mut saved: libc::termios = unsafe { std::mem::zeroed() };
+        if unsafe { libc::tcgetattr(tty.as_raw_fd(), &mut saved) } != 0 {
+            anyhow::bail!(
+                "--operator keyboard needs a terminal: /dev/tty: {}",
+                std::io::Error::last_os_error()
+            );
+        }
+        Ok(Self { tty, saved })
+    }
+}
+
+impl Drop for TerminalGuard {
+    fn drop(&mut self) {
+        use std::io::Write;
+        use std::os::fd::AsRawFd;
+        // SAFETY: the settings read from this very terminal at start.
+        unsafe { libc::tcsetattr(self.tty.as_raw_fd(), libc::TCSANOW, &self.saved) };
+        // Cursor shown, main screen back (no-ops when the teleop already did it).
+        let _ = self.tty.write_all(b"\x1b[?25h\x1b[?1049l");
+        let _ = self.tty.flush();
+    }
 }
 
 fn eval(a: EvalArgs) -> Result<()> {

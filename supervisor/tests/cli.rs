@@ -176,3 +176,36 @@ fn in_process_training_runs_labels_interventions_and_checkpoints() {
     assert!(online > 0);
     let _ = std::fs::remove_dir_all(&out);
 }
+
+#[test]
+fn keyboard_needs_real_time_and_a_terminal() {
+    let dir = empty_dir("kbd-cli");
+    let out = gains()
+        .args([
+            "train",
+            "--operator",
+            "keyboard",
+            "--mode",
+            "lockstep",
+            "--out",
+        ])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert_fails_saying(&out, &["keyboard", "--mode realtime"]);
+    // No controlling terminal (a new session): a clear error before anything starts.
+    let mut cmd = gains();
+    cmd.args(["train", "--operator", "keyboard", "--out"])
+        .arg(&dir);
+    // SAFETY: setsid in the forked child only.
+    unsafe {
+        use std::os::unix::process::CommandExt;
+        cmd.pre_exec(|| {
+            libc::setsid();
+            Ok(())
+        });
+    }
+    let out = cmd.output().unwrap();
+    assert_fails_saying(&out, &["needs a terminal", "/dev/tty"]);
+    assert!(!dir.join("config.toml").exists(), "a run was started");
+}
