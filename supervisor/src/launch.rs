@@ -72,6 +72,24 @@ fn is_level(r: Role, i: usize) -> bool {
 }
 
 impl Beats {
+    /// Takes every heartbeat of run `run` waiting in `sub`.
+    fn drain(
+        &mut self,
+        sub: &iceoryx2::port::subscriber::Subscriber<
+            iceoryx2::prelude::ipc::Service,
+            Heartbeat,
+            (),
+        >,
+        run: u64,
+    ) -> Result<()> {
+        while let Some(h) = sub.receive()? {
+            if h.run == run {
+                self.update(&h);
+            }
+        }
+        Ok(())
+    }
+
     pub fn get(&self, r: Role) -> Option<&Heartbeat> {
         self.last[r as usize].as_ref()
     }
@@ -263,11 +281,7 @@ pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
             }
         }
         std::thread::sleep(Duration::from_millis(20));
-        while let Some(h) = beats_sub.receive()? {
-            if h.run == s.cfg.run.run_id {
-                beats.update(&h);
-            }
-        }
+        beats.drain(&beats_sub, s.cfg.run.run_id)?;
         // Reap at once: a zombie keeps its node lock and looks alive to iceoryx2.
         for p in procs.iter_mut() {
             let Some(c) = &mut p.child else { continue };
@@ -337,11 +351,7 @@ pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
     stop_ladder(&mut front);
     stop_ladder(&mut back);
     // Final counters from the last heartbeats.
-    while let Some(h) = beats_sub.receive()? {
-        if h.run == s.cfg.run.run_id {
-            beats.update(&h);
-        }
-    }
+    beats.drain(&beats_sub, s.cfg.run.run_id)?;
     let restarts = front
         .iter()
         .chain(back.iter())
