@@ -367,6 +367,10 @@ impl GamepadOperator {
 }
 
 impl Operator for GamepadOperator {
+    fn cause(&self) -> &'static str {
+        "button"
+    }
+
     fn decide(&mut self, f: &Frame, _expert: &[f32]) -> bool {
         self.drain();
         self.mapper.decide(f)

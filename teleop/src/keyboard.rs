@@ -358,6 +358,10 @@ impl KeyboardOperator {
 }
 
 impl Operator for KeyboardOperator {
+    fn cause(&self) -> &'static str {
+        "key"
+    }
+
     fn decide(&mut self, f: &Frame, _expert: &[f32]) -> bool {
         self.pump();
         self.keys.decide(f)

@@ -65,6 +65,10 @@ pub trait Operator: Send {
     fn interactive(&self) -> bool {
         false
     }
+    /// Why the operator took over last (for `operator.csv`).
+    fn cause(&self) -> &'static str {
+        ""
+    }
 }
 
 /// "Expert takes over when no progress" (the in-process trainer's rule).
@@ -92,6 +96,10 @@ impl NoProgressRule {
 }
 
 impl Operator for NoProgressRule {
+    fn cause(&self) -> &'static str {
+        "stall"
+    }
+
     fn decide(&mut self, f: &Frame, _expert: &[f32]) -> bool {
         if f.has(frame::FIRST) {
             self.best = f32::MIN;
@@ -207,14 +215,18 @@ impl OperatorLog {
             .with_context(|| format!("opening {}", path.display()))?;
         let mut out = std::io::BufWriter::new(f);
         if new {
-            writeln!(out, "episode,step,event,detail")?;
+            writeln!(out, "episode,step,event,detail,cause")?;
         }
         Ok(Self { out })
     }
 
-    fn row(&mut self, f: &Frame, event: &str, detail: u32) {
+    fn row(&mut self, f: &Frame, event: &str, detail: u32, cause: &str) {
         // Rare rows, flushed at once so a reader (or a test) sees them while the run goes on.
-        let _ = writeln!(self.out, "{},{},{event},{detail}", f.id.episode, f.id.step);
+        let _ = writeln!(
+            self.out,
+            "{},{},{event},{detail},{cause}",
+            f.id.episode, f.id.step
+        );
         let _ = self.out.flush();
     }
 }
@@ -290,7 +302,12 @@ impl Teleop {
 
     fn log(&mut self, f: &Frame, event: &str, detail: u32) {
         if let Some(l) = &mut self.log {
-            l.row(f, event, detail);
+            let cause = if event == "press" {
+                self.operator.cause()
+            } else {
+                ""
+            };
+            l.row(f, event, detail, cause);
         }
     }
 
@@ -373,7 +390,7 @@ impl Teleop {
         if let Some(l) = &mut self.log {
             let mut f = Frame::zeroed();
             f.id = id;
-            l.row(&f, "request", r);
+            l.row(&f, "request", r, "");
         }
         Some(&self.msg)
     }

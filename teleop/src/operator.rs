@@ -7,8 +7,9 @@
 //! A model is three parts, all seeded:
 //! - a **trigger** (when a person would see the policy failing): the task's progress measure
 //!   (dense reward) has not reached a new best for `stall_steps`; a safety violation is
-//!   imminent (the TCP, moving on, would leave the workspace within `lookahead` steps, or a
-//!   speed is within `speed_frac` of its limit); or the applied motion has pointed away from
+//!   imminent (the TCP, moving on, would leave the workspace through a wall or the ceiling
+//!   within `lookahead` steps — not the floor: the work is on the table — or a speed is
+//!   within `speed_frac` of its limit); or the applied motion has pointed away from
 //!   the expert's for `deviation_steps` steps;
 //! - a **reaction delay**, drawn per event: lognormal(median, σ) + uniform(0, `judge_s`)
 //!   (how long this person waits to be sure) + with probability `lapse_p` a lapse of
@@ -265,6 +266,8 @@ pub struct SimOperator {
     prev_tcp: [f64; 3],
     /// `prev_tcp` is a real position (a FIRST frame's facts are the reset's, not a step's).
     has_tcp: bool,
+    /// Which imminent violation was seen last (for the log).
+    imminent_what: &'static str,
     pub last_cue: Option<Cue>,
 }
 
@@ -282,6 +285,7 @@ impl SimOperator {
             has_prev: false,
             prev_tcp: [0.0; 3],
             has_tcp: false,
+            imminent_what: "",
             last_cue: None,
         }
     }
@@ -319,10 +323,15 @@ impl SimOperator {
             }
         }
         let tcp = tcp_mid(f);
-        let imminent = self.has_tcp && self.imminent(f, tcp);
+        let imminent = if self.has_tcp {
+            self.imminent(f, tcp)
+        } else {
+            None
+        };
         self.prev_tcp = tcp;
         self.has_tcp = !f.has(frame::FIRST);
-        if imminent {
+        if let Some(what) = imminent {
+            self.imminent_what = what;
             Some(Cue::ImminentViolation)
         } else if self.p.stall_steps > 0 && self.since_best >= self.p.stall_steps {
             Some(Cue::Stall)
@@ -333,20 +342,27 @@ impl SimOperator {
         }
     }
 
-    fn imminent(&self, f: &Frame, tcp: [f64; 3]) -> bool {
+    /// Which imminent violation the frame shows, if any.
+    fn imminent(&self, f: &Frame, tcp: [f64; 3]) -> Option<&'static str> {
         let s = &self.spec.safety;
-        if f.facts.joint_vel_ratio >= self.p.speed_frac * s.joint_vel_fraction
-            || f.facts.tcp_speed >= self.p.speed_frac * s.tcp_speed_max
-        {
-            return true;
+        if f.facts.joint_vel_ratio >= self.p.speed_frac * s.joint_vel_fraction {
+            return Some("imminent_joint_speed");
+        }
+        if f.facts.tcp_speed >= self.p.speed_frac * s.tcp_speed_max {
+            return Some("imminent_tcp_speed");
         }
         let w = &s.workspace;
-        (0..3).any(|i| {
-            let v = tcp[i] - self.prev_tcp[i];
-            let ahead = tcp[i] + self.p.lookahead * v;
-            (v < 0.0 && ahead < w.min[i] + self.p.margin_m)
-                || (v > 0.0 && ahead > w.max[i] - self.p.margin_m)
-        })
+        // Not the floor: every HIL-RM task works on the table, so heading down to it is
+        // normal (grasping), and the controller's target box stops short of it anyway.
+        const EXIT: [&str; 3] = ["imminent_exit_x", "imminent_exit_y", "imminent_exit_z"];
+        (0..3)
+            .find(|&i| {
+                let v = tcp[i] - self.prev_tcp[i];
+                let ahead = tcp[i] + self.p.lookahead * v;
+                (i < 2 && v < 0.0 && ahead < w.min[i] + self.p.margin_m)
+                    || (v > 0.0 && ahead > w.max[i] - self.p.margin_m)
+            })
+            .map(|i| EXIT[i])
     }
 
     fn reset_watch(&mut self, f: &Frame) {
@@ -366,6 +382,15 @@ fn tcp_mid(f: &Frame) -> [f64; 3] {
 }
 
 impl Operator for SimOperator {
+    fn cause(&self) -> &'static str {
+        match self.last_cue {
+            Some(Cue::Stall) => "stall",
+            Some(Cue::ImminentViolation) => self.imminent_what,
+            Some(Cue::Deviation) => "deviation",
+            None => "",
+        }
+    }
+
     fn decide(&mut self, f: &Frame, expert: &[f32]) -> bool {
         let step = f.id.step;
         if f.has(frame::FIRST) {
@@ -540,6 +565,31 @@ mod tests {
         f.dense_reward = 2.0;
         f.facts.tcp_min[0] = w.max[0] - 0.03;
         f.facts.tcp_max[0] = w.max[0] - 0.03;
+        assert!(o.decide(&f, &[]));
+        assert_eq!(o.last_cue, Some(Cue::ImminentViolation));
+    }
+
+    #[test]
+    fn heading_down_to_the_table_is_not_an_imminent_violation() {
+        let p = no_deviation(Preset::Ideal.params());
+        let mut o = SimOperator::new(p, spec(), 1);
+        let w = spec().safety.workspace;
+        let mut f = frame(0, 0.0, frame::FIRST, Source::None);
+        o.decide(&f, &[]);
+        f.flags = 0;
+        // 3 cm a step down, 3 cm above the floor: grasping, not a danger.
+        for (s, z) in [(1u32, 0.09), (2, 0.06), (3, 0.03)] {
+            f.id.step = s;
+            f.dense_reward = s as f32;
+            f.facts.tcp_min[2] = w.min[2] + z;
+            f.facts.tcp_max[2] = w.min[2] + z;
+            assert!(!o.decide(&f, &[]), "step {s}");
+        }
+        // Heading for the ceiling is.
+        f.id.step = 4;
+        f.dense_reward = 4.0;
+        f.facts.tcp_min[2] = w.max[2] - 0.03;
+        f.facts.tcp_max[2] = w.max[2] - 0.03;
         assert!(o.decide(&f, &[]));
         assert_eq!(o.last_cue, Some(Cue::ImminentViolation));
     }
