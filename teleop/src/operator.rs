@@ -331,6 +331,14 @@ impl SimOperator {
         self.prev_tcp = tcp;
         self.has_tcp = !f.has(frame::FIRST);
         if let Some(what) = imminent {
+            tracing::info!(
+                step = f.id.step,
+                what,
+                tcp = ?tcp,
+                joint_vel_ratio = f.facts.joint_vel_ratio,
+                tcp_speed = f.facts.tcp_speed,
+                "imminent violation seen"
+            );
             self.imminent_what = what;
             Some(Cue::ImminentViolation)
         } else if self.p.stall_steps > 0 && self.since_best >= self.p.stall_steps {
@@ -397,6 +405,8 @@ impl Operator for SimOperator {
             self.phase = Phase::Watching;
             self.best = f32::MIN;
             self.has_prev = false;
+            // The last episode's TCP is no reference: the reset moved the arm.
+            self.has_tcp = false;
             self.last_cue = None;
         }
         let cue = self.cue(f);
@@ -567,6 +577,27 @@ mod tests {
         f.facts.tcp_max[0] = w.max[0] - 0.03;
         assert!(o.decide(&f, &[]));
         assert_eq!(o.last_cue, Some(Cue::ImminentViolation));
+    }
+
+    #[test]
+    fn a_new_episode_is_not_an_imminent_violation() {
+        let p = no_deviation(Preset::Ideal.params());
+        let mut o = SimOperator::new(p, spec(), 1);
+        let w = spec().safety.workspace;
+        let mut f = frame(0, 0.0, frame::FIRST, Source::None);
+        o.decide(&f, &[]);
+        f.flags = 0;
+        f.id.step = 1;
+        f.facts.tcp_min[0] = w.max[0] - 0.1;
+        f.facts.tcp_max[0] = w.max[0] - 0.1;
+        assert!(!o.decide(&f, &[]));
+        // The next episode's FIRST frame carries the reset's (zero) facts: no jump to judge.
+        let g = frame(0, 0.0, frame::FIRST, Source::None);
+        let mut g = g;
+        g.facts = shm_schema::Facts::default();
+        g.id.episode = 1;
+        assert!(!o.decide(&g, &[]));
+        assert_eq!(o.last_cue, None);
     }
 
     #[test]

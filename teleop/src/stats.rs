@@ -246,3 +246,49 @@ mod tests {
         assert!(con.mean_spread_frames < inc.mean_spread_frames);
     }
 }
+
+#[cfg(test)]
+mod expert_tests {
+    use super::*;
+    use crate::operator::Preset;
+
+    /// A person watching the expert itself should see nothing to intervene on.
+    #[test]
+    fn the_experts_own_episodes_give_no_imminent_violation_cue() {
+        for task in [TaskId::PickCube, TaskId::OpenCabinet] {
+            let mut plant = Plant::new(EnvConfig::new(task, 3), 0).unwrap();
+            let spec = *plant.env.spec();
+            let dim = spec.action.dim();
+            let mut expert = vec![0.0f32; dim];
+            let mut causes = std::collections::BTreeMap::new();
+            for _ in 0..10 {
+                let mut op = SimOperator::new(Preset::Ideal.params(), spec, 1);
+                let mut f = *plant.reset(EpisodeEnd::None, Reason::None);
+                loop {
+                    plant.env.expert_action(&mut expert);
+                    let mut g = f;
+                    g.applied_source = Source::Policy as u32;
+                    if op.decide(&g, &expert) {
+                        *causes.entry(op.cause()).or_insert(0) += 1;
+                        op = SimOperator::new(Preset::Ideal.params(), spec, 1);
+                    }
+                    if f.has(frame::DONE) {
+                        break;
+                    }
+                    let mut c = Command::zeroed();
+                    c.id = f.id;
+                    c.verdict = Verdict::Apply as u32;
+                    c.source = Source::Policy as u32;
+                    c.action[..dim].copy_from_slice(&expert);
+                    plant.apply(&c).unwrap();
+                    f = plant.frame;
+                }
+            }
+            eprintln!("{task}: {causes:?}");
+            assert!(
+                !causes.keys().any(|k| k.starts_with("imminent")),
+                "{task}: {causes:?}"
+            );
+        }
+    }
+}
