@@ -560,7 +560,7 @@ pub fn counter_names(role: Role) -> [&'static str; 8] {
             "steps",
             "intervention_steps",
             "segments",
-            "",
+            "refused",
             "",
             "",
             "",
