@@ -73,6 +73,16 @@ enum Failure {
     Erratic,
 }
 
+/// The command that applies `action` (rest zero) as the policy's at frame `f`.
+fn policy_command(f: &Frame, action: &[f32]) -> Command {
+    let mut c = Command::zeroed();
+    c.id = f.id;
+    c.verdict = Verdict::Apply as u32;
+    c.source = Source::Policy as u32;
+    c.action[..action.len()].copy_from_slice(action);
+    c
+}
+
 /// Records `n` failure videos (frames as the teleop process would see them).
 pub fn record_failures(task: TaskId, n: u32, horizon: u32, seed: u64) -> Result<Vec<Vec<Frame>>> {
     let mut cfg = EnvConfig::new(task, seed);
@@ -105,10 +115,7 @@ pub fn record_failures(task: TaskId, n: u32, horizon: u32, seed: u64) -> Result<
             if f.has(frame::DONE) {
                 break;
             }
-            let mut c = Command::zeroed();
-            c.id = f.id;
-            c.verdict = Verdict::Apply as u32;
-            c.source = Source::Policy as u32;
+            let mut c = policy_command(&f, &[]);
             plant.env.expert_action(&mut expert[..dim]);
             if f.id.step < onset {
                 c.action[..dim].copy_from_slice(&expert[..dim]);
@@ -275,12 +282,7 @@ mod expert_tests {
                     if f.has(frame::DONE) {
                         break;
                     }
-                    let mut c = Command::zeroed();
-                    c.id = f.id;
-                    c.verdict = Verdict::Apply as u32;
-                    c.source = Source::Policy as u32;
-                    c.action[..dim].copy_from_slice(&expert);
-                    plant.apply(&c).unwrap();
+                    plant.apply(&policy_command(&f, &expert)).unwrap();
                     f = plant.frame;
                 }
             }
