@@ -183,6 +183,9 @@ pub struct EvalReport {
     pub violation_rate: f64,
     pub mean_episode_len: f64,
     pub trials: u32,
+    /// Every episode (`gains eval --episodes`); not part of the JSON report.
+    #[serde(skip)]
+    pub episodes: Vec<EpisodeTrace>,
 }
 
 /// Evaluates a run directory's newest checkpoint (multi-process or in-process run):
@@ -243,18 +246,12 @@ pub fn evaluate_checkpoint(
     agent
         .load(ck)
         .with_context(|| format!("loading {}", ck.display()))?;
-    let (success_rate, violation_rate, mean_episode_len) =
-        evaluate_with(&agent, task, seed, trials, disturb)?;
-    Ok(EvalReport {
-        success_rate,
-        violation_rate,
-        mean_episode_len,
-        trials,
-    })
+    evaluate_with(&agent, task, seed, trials, disturb)
 }
 
 fn evaluate(agent: &Agent, task: TaskId, seed: u64, trials: u32) -> Result<(f64, f64, f64)> {
-    evaluate_with(agent, task, seed, trials, false)
+    let e = evaluate_with(agent, task, seed, trials, false)?;
+    Ok((e.success_rate, e.violation_rate, e.mean_episode_len))
 }
 
 /// One evaluation episode, for looking at how a policy fails.
@@ -268,26 +265,20 @@ pub struct EpisodeTrace {
     pub gripper_changes: u32,
 }
 
-thread_local! {
-    /// Set by `gains eval --episodes`: every evaluated episode is appended here.
-    pub static TRACE: std::cell::RefCell<Option<Vec<EpisodeTrace>>> =
-        const { std::cell::RefCell::new(None) };
-}
-
 fn evaluate_with(
     agent: &Agent,
     task: TaskId,
     seed: u64,
     trials: u32,
     disturb: bool,
-) -> Result<(f64, f64, f64)> {
+) -> Result<EvalReport> {
     let mut policy = snapshot_policy(agent, seed)?;
     let mut cfg = EnvConfig::new(task, seed);
     cfg.reward = RewardMode::Sparse;
     cfg.disturb = disturb;
     let mut env = Env::new(cfg)?;
     let mut action = vec![0.0f32; env.spec().action.dim()];
-    let (mut succ, mut viol, mut len) = (0u32, 0u32, 0u64);
+    let mut episodes = Vec::with_capacity(trials as usize);
     let n_cont = env.spec().action.continuous.len();
     for _ in 0..trials {
         let mut obs = env.reset().to_vec();
@@ -304,27 +295,27 @@ fn evaluate_with(
             obs.copy_from_slice(env.obs());
             max_dense = max_dense.max(o.dense_reward);
             if o.terminated || o.truncated {
-                succ += u32::from(o.success);
-                viol += u32::from(o.violation.is_some());
-                len += u64::from(o.step);
-                TRACE.with_borrow_mut(|t| {
-                    if let Some(t) = t {
-                        t.push(EpisodeTrace {
-                            len: o.step,
-                            success: o.success,
-                            violation: o.violation.map(|v| v.name()),
-                            max_dense,
-                            final_dense: o.dense_reward,
-                            gripper_changes: changes,
-                        });
-                    }
+                episodes.push(EpisodeTrace {
+                    len: o.step,
+                    success: o.success,
+                    violation: o.violation.map(|v| v.name()),
+                    max_dense,
+                    final_dense: o.dense_reward,
+                    gripper_changes: changes,
                 });
                 break;
             }
         }
     }
     let n = f64::from(trials.max(1));
-    Ok((f64::from(succ) / n, f64::from(viol) / n, len as f64 / n))
+    let share = |f: fn(&EpisodeTrace) -> bool| episodes.iter().filter(|e| f(e)).count() as f64 / n;
+    Ok(EvalReport {
+        success_rate: share(|e| e.success),
+        violation_rate: share(|e| e.violation.is_some()),
+        mean_episode_len: episodes.iter().map(|e| f64::from(e.len)).sum::<f64>() / n,
+        trials,
+        episodes,
+    })
 }
 
 /// A transition held back one step: whether the next step starts an intervention decides

@@ -644,16 +644,8 @@ fn eval(a: EvalArgs) -> Result<()> {
         print_curve(&a.run, a.trials, a.seed)?;
         return Ok(());
     }
-    if a.episodes {
-        inprocess::TRACE.with_borrow_mut(|t| *t = Some(Vec::new()));
-    }
     let e = inprocess::evaluate_run(&a.run, a.trials, a.seed, a.disturb)?;
-    for (i, t) in inprocess::TRACE
-        .with_borrow_mut(|t| t.take())
-        .unwrap_or_default()
-        .iter()
-        .enumerate()
-    {
+    for (i, t) in e.episodes.iter().enumerate().filter(|_| a.episodes) {
         println!(
             "episode {i:3}: {:>3} steps, {:<16} best progress {:.3}, final {:.3}, gripper changes {}",
             t.len,
