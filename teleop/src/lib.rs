@@ -43,9 +43,14 @@ pub struct Status {
 
 /// When an operator takes over and hands back.
 pub trait Operator: Send {
-    /// Called once per new frame with the expert's action at this state; true while the
-    /// operator is in control.
+    /// Called once per new frame with the expert's action at this state (empty unless
+    /// [`Operator::wants_expert`]); true while the operator is in control.
     fn decide(&mut self, frame: &Frame, expert: &[f32]) -> bool;
+    /// True when deciding needs the expert's action (otherwise it is computed only while
+    /// the operator is in control).
+    fn wants_expert(&self) -> bool {
+        false
+    }
     /// Requests (bits of `shm_schema::intervention`) raised since the last call.
     fn requests(&mut self) -> u32 {
         0
@@ -340,8 +345,13 @@ impl Teleop {
         }
         let was = self.msg.active != 0 && !first;
         let dim = f.act_dim as usize;
-        self.task.expert(f.obs(), &mut self.expert[..dim]);
-        let active = self.operator.decide(f, &self.expert[..dim]);
+        let wants = self.operator.wants_expert();
+        if wants {
+            self.task.expert(f.obs(), &mut self.expert[..dim]);
+        }
+        let active = self
+            .operator
+            .decide(f, if wants { &self.expert[..dim] } else { &[] });
         if active && !was {
             self.segments += 1;
             self.status.refused = false;
@@ -364,8 +374,10 @@ impl Teleop {
             self.intervention_steps += 1;
             let own =
                 self.device_source && self.operator.device_action(f, &mut self.msg.action[..dim]);
-            if !own {
+            if !own && wants {
                 self.msg.action[..dim].copy_from_slice(&self.expert[..dim]);
+            } else if !own {
+                self.task.expert(f.obs(), &mut self.msg.action[..dim]);
             }
         }
         self.status.episode = f.id.episode;

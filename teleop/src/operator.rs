@@ -390,6 +390,11 @@ fn tcp_mid(f: &Frame) -> [f64; 3] {
 }
 
 impl Operator for SimOperator {
+    fn wants_expert(&self) -> bool {
+        // The deviation cue compares the applied motion with the expert's.
+        self.p.deviation_steps > 0
+    }
+
     fn cause(&self) -> &'static str {
         match self.last_cue {
             Some(Cue::Stall) => "stall",
