@@ -216,6 +216,27 @@ pub struct SupervisorSection {
     /// Niceness of the learner process (0..=19): the control path then preempts it on a
     /// shared core instead of waiting for its time slice.
     pub learner_nice: i32,
+    /// Where the processes run: `auto` (split in real-time mode, shared in lockstep),
+    /// `shared` (the kernel places every process anywhere) or `split` (control path and
+    /// learner pinned to disjoint CPUs).
+    pub cpu_placement: CpuPlacement,
+    /// Split placement: CPUs of simhost, actor, teleop and watchdog (empty = the last CPU
+    /// the supervisor may use). One core for the whole chain turns each of its wake-ups into
+    /// a local context switch instead of an inter-processor wake-up of an idle vCPU.
+    pub control_cpus: Vec<usize>,
+    /// Split placement: CPUs of the learner (empty = every allowed CPU not in
+    /// `control_cpus`).
+    pub learner_cpus: Vec<usize>,
+}
+
+/// Process placement on CPUs (`[supervisor] cpu_placement`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum CpuPlacement {
+    #[default]
+    Auto,
+    Shared,
+    Split,
 }
 
 impl Default for SupervisorSection {
@@ -227,6 +248,9 @@ impl Default for SupervisorSection {
             eval_trials: 100,
             curve_trials: 20,
             learner_nice: 10,
+            cpu_placement: CpuPlacement::Auto,
+            control_cpus: Vec::new(),
+            learner_cpus: Vec::new(),
         }
     }
 }

@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use iceoryx2::prelude::*;
 use serde::Serialize;
-use shm_schema::config::RunConfig;
+use shm_schema::config::{CpuPlacement, RunConfig};
 use shm_schema::process::{LatencyLog, RoleCtx};
 use shm_schema::{Bus, Channel, Heartbeat, Role};
 use simhost::TaskId;
@@ -33,6 +33,8 @@ pub struct BenchOptions {
     pub steps: u64,
     /// Round trips (or steps) at the start of a run left out (start-up, first episodes).
     pub skip: u64,
+    /// `[supervisor] cpu_placement` (None: the bench's default).
+    pub placement: Option<CpuPlacement>,
     /// Where the bench runs go (removed afterwards unless `keep`).
     pub out: PathBuf,
     pub keep: bool,
@@ -84,10 +86,33 @@ pub fn bench_config(o: &BenchOptions) -> Result<RunConfig> {
     cfg.run.record_latency = true;
     cfg.teleop.operator = "none".into();
     cfg.supervisor.eval_trials = 0;
+    if let Some(p) = o.placement {
+        cfg.supervisor.cpu_placement = p;
+    }
     let agent = crate::inprocess::agent_config_for(o.task, agents::Method::Gains, o.seed)?;
     cfg.agent = toml::from_str(&agent.to_toml_string()?)?;
     fresh_prefix(&mut cfg)?;
     Ok(cfg)
+}
+
+/// Loop and weights default to the real-time layout: the control path on one CPU, the
+/// learner on the rest (when there are two CPUs to split).
+fn latency_placement(cfg: &mut RunConfig, o: &BenchOptions) -> Result<()> {
+    if o.placement.is_none() && launch::allowed_cpus()?.len() >= 2 {
+        cfg.supervisor.cpu_placement = CpuPlacement::Split;
+    }
+    Ok(())
+}
+
+/// What a bench config's placement resolves to, for the report.
+fn placement_json(cfg: &RunConfig) -> Result<serde_json::Value> {
+    let pl = launch::placement(cfg, &launch::allowed_cpus()?)?;
+    Ok(match pl {
+        Some(p) => {
+            serde_json::json!({"split": true, "control_cpus": p.control, "learner_cpus": p.learner})
+        }
+        None => serde_json::json!({"split": false}),
+    })
 }
 
 fn fresh_prefix(cfg: &mut RunConfig) -> Result<()> {
@@ -196,6 +221,7 @@ fn load_avg() -> f64 {
 
 fn loop_run(o: &BenchOptions, name: &str, loaded: bool) -> Result<(Percentiles, f64)> {
     let mut cfg = bench_config(o)?;
+    latency_placement(&mut cfg, o)?;
     if loaded {
         busy_learner(&mut cfg);
     } else {
@@ -217,8 +243,11 @@ fn loop_run(o: &BenchOptions, name: &str, loaded: bool) -> Result<(Percentiles, 
 
 /// `gains bench loop`.
 pub fn bench_loop(o: &BenchOptions) -> Result<serde_json::Value> {
+    let mut probe = bench_config(o)?;
+    latency_placement(&mut probe, o)?;
+    let placement = placement_json(&probe)?;
     println!(
-        "control-step round trip (frame published -> vetted command in simhost), {} {} steps per run, first {} left out",
+        "control-step round trip (frame published -> vetted command in simhost), {} {} steps per run, first {} left out, placement {placement}",
         o.task, o.steps, o.skip
     );
     let la0 = load_avg();
@@ -247,6 +276,7 @@ pub fn bench_loop(o: &BenchOptions) -> Result<serde_json::Value> {
         "loaded": loaded,
         "idle_steps_per_s": idle_rate,
         "loaded_steps_per_s": loaded_rate,
+        "placement": placement,
         "loadavg": [la0, la1],
     }))
 }
@@ -254,6 +284,8 @@ pub fn bench_loop(o: &BenchOptions) -> Result<serde_json::Value> {
 /// `gains bench weights`.
 pub fn bench_weights(o: &BenchOptions) -> Result<serde_json::Value> {
     let mut cfg = bench_config(o)?;
+    latency_placement(&mut cfg, o)?;
+    let placement = placement_json(&cfg)?;
     // Training from a short warm-up, the actor not paced by the learner: the learner
     // publishes as fast as it updates while the control loop runs beside it.
     cfg.learner.warmup = short_warmup(&cfg);
@@ -269,7 +301,7 @@ pub fn bench_weights(o: &BenchOptions) -> Result<serde_json::Value> {
     let blob_bytes = agents::Agent::new(&agent)?.weights()?.to_flat().len() * 4;
     println!(
         "weights: learner publishes a version -> the actor swaps it in; {} {} steps, warmup {}, \
-         utd {}, actor not paced, publish every {} updates, blob {} bytes",
+         utd {}, actor not paced, publish every {} updates, blob {} bytes, placement {placement}",
         o.task, o.steps, cfg.learner.warmup, cfg.learner.utd, cfg.learner.publish_every, blob_bytes
     );
     let la0 = load_avg();
@@ -292,6 +324,7 @@ pub fn bench_weights(o: &BenchOptions) -> Result<serde_json::Value> {
         "max_us": p.max_us,
         "samples": p.samples,
         "blob_bytes": blob_bytes,
+        "placement": placement,
     }))
 }
 

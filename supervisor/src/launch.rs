@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use iceoryx2::prelude::*;
 use serde::Serialize;
-use shm_schema::config::RunConfig;
+use shm_schema::config::{CpuPlacement, Mode, RunConfig};
 use shm_schema::{Bus, Channel, Heartbeat, Role};
 
 /// Start order: consumers first, so the first frame finds everyone listening.
@@ -132,6 +132,8 @@ pub struct RunSummary {
     pub vetoes: u64,
     pub segments_refused: u64,
     pub restarts: Vec<(String, u32)>,
+    /// CPUs of the control path and the learner (split placement), `null` when shared.
+    pub placement: Option<Placement>,
     pub wall_s: f64,
     pub stopped_because: String,
 }
@@ -160,7 +162,104 @@ pub struct Supervise {
     pub on_tick: Option<Box<TickFn>>,
 }
 
-fn spawn(bin_dir: &Path, run_dir: &Path, role: Role, nice: i32) -> Result<Child> {
+/// CPUs the supervisor itself may run on (its affinity mask), ascending.
+pub fn allowed_cpus() -> Result<Vec<usize>> {
+    // SAFETY: a zeroed cpu_set_t is a valid empty set; sched_getaffinity fills it.
+    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    let rc =
+        unsafe { libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) };
+    if rc != 0 {
+        bail!("sched_getaffinity: {}", std::io::Error::last_os_error());
+    }
+    Ok((0..libc::CPU_SETSIZE as usize)
+        .filter(|&c| unsafe { libc::CPU_ISSET(c, &set) })
+        .collect())
+}
+
+/// Where the roles run under split placement.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
+pub struct Placement {
+    /// simhost, actor, teleop, watchdog.
+    pub control: Vec<usize>,
+    pub learner: Vec<usize>,
+}
+
+impl Placement {
+    fn cpus(&self, role: Role) -> &[usize] {
+        if role == Role::Learner {
+            &self.learner
+        } else {
+            &self.control
+        }
+    }
+}
+
+/// Resolves `[supervisor] cpu_placement` against the CPUs this process may use: `None` when
+/// processes are not pinned. Split needs two CPUs; auto splits only in real-time mode (in
+/// lockstep the chain is sequential anyway and the learner is better off with every core).
+pub fn placement(cfg: &RunConfig, allowed: &[usize]) -> Result<Option<Placement>> {
+    let sc = &cfg.supervisor;
+    let split = match sc.cpu_placement {
+        CpuPlacement::Shared => return Ok(None),
+        CpuPlacement::Split => true,
+        CpuPlacement::Auto => cfg.run.mode == Mode::Realtime && allowed.len() >= 2,
+    };
+    if !split {
+        return Ok(None);
+    }
+    let fmt = |v: &[usize]| format!("{v:?}");
+    let check = |what: &str, v: &[usize]| -> Result<()> {
+        if let Some(c) = v.iter().find(|c| !allowed.contains(c)) {
+            bail!(
+                "[supervisor] {what} names CPU {c}, but this process may only use CPUs {}",
+                fmt(allowed)
+            );
+        }
+        Ok(())
+    };
+    check("control_cpus", &sc.control_cpus)?;
+    check("learner_cpus", &sc.learner_cpus)?;
+    let control = if sc.control_cpus.is_empty() {
+        allowed.last().map(|&c| vec![c]).unwrap_or_default()
+    } else {
+        sc.control_cpus.clone()
+    };
+    let learner = if sc.learner_cpus.is_empty() {
+        allowed
+            .iter()
+            .copied()
+            .filter(|c| !control.contains(c))
+            .collect()
+    } else {
+        sc.learner_cpus.clone()
+    };
+    if control.is_empty() || learner.is_empty() {
+        bail!(
+            "cpu_placement = \"split\" needs CPUs for both the control path and the learner \
+             (control {}, learner {}; this process may use CPUs {})",
+            fmt(&control),
+            fmt(&learner),
+            fmt(allowed)
+        );
+    }
+    if let Some(c) = control.iter().find(|c| learner.contains(c)) {
+        bail!(
+            "[supervisor] control_cpus {} and learner_cpus {} share CPU {c}: split placement \
+             keeps them apart (use cpu_placement = \"shared\" to let them mix)",
+            fmt(&control),
+            fmt(&learner)
+        );
+    }
+    Ok(Some(Placement { control, learner }))
+}
+
+fn spawn(
+    bin_dir: &Path,
+    run_dir: &Path,
+    role: Role,
+    nice: i32,
+    cpus: Option<&[usize]>,
+) -> Result<Child> {
     let bin = role_binary(bin_dir, role)?;
     let logs = run_dir.join("logs");
     std::fs::create_dir_all(&logs)?;
@@ -176,6 +275,18 @@ fn spawn(bin_dir: &Path, run_dir: &Path, role: Role, nice: i32) -> Result<Child>
         .stdin(Stdio::null())
         .stdout(out.try_clone()?)
         .stderr(out);
+    // SAFETY: a zeroed cpu_set_t is a valid empty set.
+    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    if let Some(cpus) = cpus {
+        for &c in cpus {
+            unsafe { libc::CPU_SET(c, &mut set) };
+        }
+        // candle's pool would otherwise size itself by the machine, not by the mask.
+        if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+            cmd.env("RAYON_NUM_THREADS", cpus.len().to_string());
+        }
+    }
+    let pin = cpus.is_some();
     // A supervisor killed outright takes its children with it (no orphans holding the run).
     // SAFETY: prctl is async-signal-safe and touches only the forked child.
     unsafe {
@@ -185,6 +296,10 @@ fn spawn(bin_dir: &Path, run_dir: &Path, role: Role, nice: i32) -> Result<Child>
             if nice != 0 {
                 // The control path wakes up ahead of a busy learner on a shared core.
                 libc::setpriority(libc::PRIO_PROCESS, 0, nice);
+            }
+            if pin && libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0
+            {
+                return Err(std::io::Error::last_os_error());
             }
             Ok(())
         });
@@ -233,8 +348,18 @@ fn stop_ladder(procs: &mut [Proc]) {
 
 /// Runs a whole training run to `cfg.run.steps` environment steps (or until stopped).
 pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
+    let placement = placement(&s.cfg, &allowed_cpus()?)?;
     let cleaned = shm_schema::clean_stale()?;
     std::fs::create_dir_all(s.run_dir.join("logs"))?;
+    if let Some(pl) = &placement {
+        tracing_line(
+            &s.run_dir,
+            &format!(
+                "split placement: simhost, actor, teleop, watchdog on CPUs {:?}, learner on {:?}",
+                pl.control, pl.learner
+            ),
+        );
+    }
     if cleaned > 0 {
         s.say(&format!(
             "cleaned the shared memory of {cleaned} dead node(s) from an earlier run"
@@ -275,7 +400,8 @@ pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
                 } else {
                     0
                 };
-                p.child = Some(spawn(&s.bin_dir, &s.run_dir, p.role, nice)?);
+                let cpus = placement.as_ref().map(|pl| pl.cpus(p.role));
+                p.child = Some(spawn(&s.bin_dir, &s.run_dir, p.role, nice, cpus)?);
                 p.starts += 1;
                 p.next_start = None;
             }
@@ -371,6 +497,7 @@ pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
         vetoes: beats.counter(Role::Watchdog, 1),
         segments_refused: beats.counter(Role::Watchdog, 3),
         restarts,
+        placement,
         wall_s: t0.elapsed().as_secs_f64(),
         stopped_because,
     };
@@ -461,4 +588,46 @@ pub fn status(run_dir: &Path, listen: Duration) -> Result<String> {
         out += "\n";
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg(mode: Mode, placement: CpuPlacement) -> RunConfig {
+        let mut c = RunConfig::default();
+        c.run.mode = mode;
+        c.supervisor.cpu_placement = placement;
+        c
+    }
+
+    #[test]
+    fn auto_splits_only_in_real_time_with_two_cpus() {
+        let rt = cfg(Mode::Realtime, CpuPlacement::Auto);
+        let p = placement(&rt, &[0, 1, 2]).unwrap().unwrap();
+        assert_eq!(p.control, vec![2]);
+        assert_eq!(p.learner, vec![0, 1]);
+        assert_eq!(placement(&rt, &[3]).unwrap(), None);
+        let ls = cfg(Mode::Lockstep, CpuPlacement::Auto);
+        assert_eq!(placement(&ls, &[0, 1]).unwrap(), None);
+        let sh = cfg(Mode::Realtime, CpuPlacement::Shared);
+        assert_eq!(placement(&sh, &[0, 1]).unwrap(), None);
+    }
+
+    #[test]
+    fn explicit_cpus_are_checked() {
+        let mut c = cfg(Mode::Lockstep, CpuPlacement::Split);
+        let err = placement(&c, &[0]).unwrap_err().to_string();
+        assert!(err.contains("needs CPUs for both"), "{err}");
+        c.supervisor.control_cpus = vec![5];
+        let err = placement(&c, &[0, 1]).unwrap_err().to_string();
+        assert!(err.contains("control_cpus names CPU 5"), "{err}");
+        c.supervisor.control_cpus = vec![0];
+        c.supervisor.learner_cpus = vec![0, 1];
+        let err = placement(&c, &[0, 1]).unwrap_err().to_string();
+        assert!(err.contains("share CPU 0"), "{err}");
+        c.supervisor.learner_cpus = vec![];
+        let p = placement(&c, &[0, 1, 2]).unwrap().unwrap();
+        assert_eq!((p.control, p.learner), (vec![0], vec![1, 2]));
+    }
 }

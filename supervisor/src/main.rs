@@ -159,6 +159,25 @@ enum ModeArg {
     Realtime,
 }
 
+/// `[supervisor] cpu_placement`.
+#[derive(Clone, Copy, ValueEnum, PartialEq)]
+enum PlacementArg {
+    Auto,
+    Shared,
+    Split,
+}
+
+impl PlacementArg {
+    fn get(self) -> shm_schema::config::CpuPlacement {
+        use shm_schema::config::CpuPlacement as P;
+        match self {
+            Self::Auto => P::Auto,
+            Self::Shared => P::Shared,
+            Self::Split => P::Split,
+        }
+    }
+}
+
 /// Flags override `--config FILE`, which overrides the defaults (the paper's numbers).
 #[derive(Args)]
 struct TrainArgs {
@@ -185,6 +204,9 @@ struct TrainArgs {
     /// keyboard).
     #[arg(long, value_enum)]
     mode: Option<ModeArg>,
+    /// Process placement on CPUs (`[supervisor] cpu_placement`): auto splits in real time.
+    #[arg(long, value_enum)]
+    placement: Option<PlacementArg>,
     #[arg(long)]
     patience: Option<u32>,
     #[arg(long)]
@@ -254,6 +276,11 @@ struct BenchRuntimeArgs {
     skip: u64,
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Process placement: `split` pins simhost, actor, teleop and watchdog to one CPU and
+    /// the learner to the others (the real-time layout), `shared` lets the kernel place
+    /// them; default split for loop and weights, auto (shared: lockstep) for pipeline.
+    #[arg(long, value_enum)]
+    placement: Option<PlacementArg>,
     /// Folder for the bench runs (default: a temporary one, removed afterwards).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -270,6 +297,7 @@ fn bench_runtime(
         seed: a.seed,
         steps: a.steps,
         skip: a.skip,
+        placement: a.placement.map(PlacementArg::get),
         keep: a.out.is_some(),
         out: a.out.unwrap_or_else(|| {
             std::env::temp_dir().join(format!("gains-bench-runtime-{}", std::process::id()))
@@ -419,6 +447,9 @@ fn resolve_config(a: &TrainArgs) -> Result<(shm_schema::config::RunConfig, PathB
             ModeArg::Lockstep => Mode::Lockstep,
             ModeArg::Realtime => Mode::Realtime,
         };
+    }
+    if let Some(p) = a.placement {
+        cfg.supervisor.cpu_placement = p.get();
     }
     if let Some(o) = a.operator {
         cfg.teleop.operator = o.name();

@@ -345,6 +345,31 @@ fn realtime_watchdog_holds_within_two_periods_of_a_stalled_actor() {
         |b| Role::ALL.iter().all(|r| b[*r as usize].is_some()) && counter(b, Role::Actor, 0) > 10,
     );
     let actor = pid(&beats, Role::Actor);
+    // Real time places the control path on its own CPU and the learner on the others.
+    let cpus_of = |p: u32| -> Vec<usize> {
+        // SAFETY: a zeroed cpu_set_t is a valid empty set; the kernel fills it.
+        let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+        let rc = unsafe {
+            libc::sched_getaffinity(p as i32, std::mem::size_of::<libc::cpu_set_t>(), &mut set)
+        };
+        assert_eq!(rc, 0, "sched_getaffinity({p})");
+        (0..libc::CPU_SETSIZE as usize)
+            .filter(|&c| unsafe { libc::CPU_ISSET(c, &set) })
+            .collect()
+    };
+    let mine = cpus_of(std::process::id());
+    if mine.len() >= 2 {
+        let control = cpus_of(actor);
+        assert_eq!(control, vec![*mine.last().unwrap()], "actor's CPUs");
+        for r in [Role::Simhost, Role::Teleop, Role::Watchdog] {
+            assert_eq!(cpus_of(pid(&beats, r)), control, "{}'s CPUs", r.name());
+        }
+        let learner = cpus_of(pid(&beats, Role::Learner));
+        assert!(
+            !learner.is_empty() && learner.iter().all(|c| !control.contains(c)),
+            "learner on {learner:?}, control path on {control:?}"
+        );
+    }
     // Frames come at 10 Hz; the newest before the stall is the reference step.
     let mut newest: Option<Frame> = None;
     while let Some(f) = frames.receive().unwrap() {
