@@ -221,9 +221,11 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     let frames = bus.publisher::<Frame>(Channel::Frame)?;
     let commands = bus.subscriber::<Command>(Channel::Command)?;
     let wake = bus.listener(Role::Simhost)?;
+    // Teleop first: on a shared control core the actor then finds the operator's state
+    // ready when its decision is done (one wake-up fewer).
     let readers = [
-        bus.notifier(Role::Actor)?,
         bus.notifier(Role::Teleop)?,
+        bus.notifier(Role::Actor)?,
         bus.notifier(Role::Watchdog)?,
     ];
     let mut hb = HeartbeatSender::new(&bus, Role::Simhost, rc.run_id)?;
