@@ -483,6 +483,8 @@ fn resolve_config(a: &TrainArgs) -> Result<(shm_schema::config::RunConfig, PathB
     let task: TaskId = cfg.run.task.parse().map_err(anyhow::Error::msg)?;
     let method = parse_method(&cfg.run.method).map_err(anyhow::Error::msg)?;
     simhost::process::parse_reward(&cfg.run.reward)?;
+    teleop::check_config(&cfg)?;
+    launch::placement(&cfg, &launch::allowed_cpus()?)?;
     // The agent for this task, then whatever the config file set in [agent].
     let mut agent = inprocess::agent_config_for(task, method, cfg.run.seed)?;
     if cfg.teleop.operator != "none" {

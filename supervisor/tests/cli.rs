@@ -209,3 +209,42 @@ fn keyboard_needs_real_time_and_a_terminal() {
     assert_fails_saying(&out, &["needs a terminal", "/dev/tty"]);
     assert!(!dir.join("config.toml").exists(), "a run was started");
 }
+
+#[test]
+fn a_bad_operator_or_placement_in_the_config_is_refused_before_anything_starts() {
+    let dir = empty_dir("bad-config");
+    for (file, needles) in [
+        (
+            "[teleop]\noperator = \"sim-inconsistent\"\n[teleop.sim]\nlapse_p = 1.5\n",
+            &["lapse_p = 1.5", "[0, 1]"][..],
+        ),
+        (
+            "[teleop]\noperator = \"sim-consistent\"\n[teleop.sim]\nmin_hold = 9\nmax_hold = 3\n",
+            &["min_hold = 9", "max_hold = 3"][..],
+        ),
+        (
+            "[teleop]\noperator = \"sim-lazy\"\n",
+            &["unknown simulated operator", "sim-lazy"][..],
+        ),
+        (
+            "[supervisor]\ncpu_placement = \"split\"\ncontrol_cpus = [4096]\n",
+            &["control_cpus names CPU 4096"][..],
+        ),
+    ] {
+        let cfg = dir.join("bad.toml");
+        std::fs::write(&cfg, file).unwrap();
+        let run = dir.join("run");
+        let out = gains()
+            .args(["train", "--steps", "10", "--quiet", "--config"])
+            .arg(&cfg)
+            .arg("--out")
+            .arg(&run)
+            .output()
+            .unwrap();
+        assert_fails_saying(&out, needles);
+        assert!(
+            !run.join("logs").exists(),
+            "a process was started for {file}"
+        );
+    }
+}

@@ -152,6 +152,29 @@ impl Operator for NoOperator {
 
 /// Builds the configured operator. Device operators (keyboard, gamepad) come from their
 /// modules; simulated ones from their presets, seeded by the run's seed.
+/// Checks `[teleop]` without opening any device, so the supervisor refuses a bad file
+/// before it starts a process (a teleop failing at start would only be restarted).
+pub fn check_config(cfg: &shm_schema::config::RunConfig) -> Result<()> {
+    let t = &cfg.teleop;
+    gamepad::PadSettings::from_config(t)?;
+    match t.action_source.as_str() {
+        "expert" | "device" => {}
+        other => bail!("unknown teleop.action_source {other:?} (expert | device)"),
+    }
+    match t.operator.as_str() {
+        "rule" | "none" | "keyboard" | "gamepad" => {}
+        name if name.starts_with("sim-") => {
+            let preset: operator::Preset = name.parse()?;
+            preset.params().with_overrides(&t.sim)?;
+        }
+        other => bail!(
+            "unknown operator {other:?} (rule | none | sim-ideal | sim-consistent | \
+             sim-inconsistent | keyboard | gamepad)"
+        ),
+    }
+    Ok(())
+}
+
 pub fn operator_from_config(ctx: &RoleCtx) -> Result<Box<dyn Operator>> {
     let t = &ctx.cfg.teleop;
     // Checked whatever the operator, so a typo in the file never waits for the device.
@@ -163,7 +186,7 @@ pub fn operator_from_config(ctx: &RoleCtx) -> Result<Box<dyn Operator>> {
         name if name.starts_with("sim-") => {
             let task: TaskId = ctx.cfg.run.task.parse().map_err(anyhow::Error::msg)?;
             let preset: operator::Preset = name.parse()?;
-            let params = preset.params().with_overrides(&t.sim);
+            let params = preset.params().with_overrides(&t.sim)?;
             Box::new(operator::SimOperator::new(
                 params,
                 *simhost::task::build(task)?.1.spec(),

@@ -192,36 +192,61 @@ impl Preset {
 }
 
 impl SimParams {
-    pub fn with_overrides(mut self, o: &SimOperatorOverrides) -> Self {
+    /// The preset with `[teleop.sim]` applied; a value that would make no person (negative
+    /// or non-finite times, a probability outside [0, 1], a lapse or hold range upside
+    /// down) is refused with its key named.
+    pub fn with_overrides(mut self, o: &SimOperatorOverrides) -> Result<Self> {
+        fn set<T: Copy>(dst: &mut T, v: Option<T>) {
+            if let Some(v) = v {
+                *dst = v;
+            }
+        }
         let r = &mut self.reaction;
-        if let Some(v) = o.stall_steps {
-            self.stall_steps = v;
+        set(&mut self.stall_steps, o.stall_steps);
+        set(&mut r.median_s, o.delay_median_s);
+        set(&mut r.sigma, o.delay_sigma);
+        set(&mut r.judge_s, o.delay_judge_s);
+        set(&mut r.lapse_p, o.lapse_p);
+        set(&mut r.lapse_min_s, o.lapse_min_s);
+        set(&mut r.lapse_max_s, o.lapse_max_s);
+        set(&mut self.min_hold, o.min_hold);
+        set(&mut self.max_hold, o.max_hold);
+        let r = &self.reaction;
+        for (key, v) in [
+            ("delay_median_s", r.median_s),
+            ("delay_sigma", r.sigma),
+            ("delay_judge_s", r.judge_s),
+            ("lapse_min_s", r.lapse_min_s),
+            ("lapse_max_s", r.lapse_max_s),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                bail!("[teleop.sim] {key} = {v}: must be a finite number >= 0");
+            }
         }
-        if let Some(v) = o.delay_median_s {
-            r.median_s = v;
+        if !(0.0..=1.0).contains(&r.lapse_p) {
+            bail!(
+                "[teleop.sim] lapse_p = {}: a probability, in [0, 1]",
+                r.lapse_p
+            );
         }
-        if let Some(v) = o.delay_sigma {
-            r.sigma = v;
+        if r.lapse_p > 0.0 && r.lapse_min_s > r.lapse_max_s {
+            bail!(
+                "[teleop.sim] lapse_min_s = {} is above lapse_max_s = {}",
+                r.lapse_min_s,
+                r.lapse_max_s
+            );
         }
-        if let Some(v) = o.delay_judge_s {
-            r.judge_s = v;
+        if self.stall_steps == 0 {
+            bail!("[teleop.sim] stall_steps = 0: at least one step without progress");
         }
-        if let Some(v) = o.lapse_p {
-            r.lapse_p = v;
+        if self.max_hold == 0 || self.min_hold > self.max_hold {
+            bail!(
+                "[teleop.sim] min_hold = {}, max_hold = {}: need 1 <= max_hold and min_hold <= max_hold",
+                self.min_hold,
+                self.max_hold
+            );
         }
-        if let Some(v) = o.lapse_min_s {
-            r.lapse_min_s = v;
-        }
-        if let Some(v) = o.lapse_max_s {
-            r.lapse_max_s = v;
-        }
-        if let Some(v) = o.min_hold {
-            self.min_hold = v;
-        }
-        if let Some(v) = o.max_hold {
-            self.max_hold = v;
-        }
-        self
+        Ok(self)
     }
 }
 
@@ -479,6 +504,59 @@ impl Operator for SimOperator {
 mod tests {
     use super::*;
     use simhost::TaskId;
+
+    #[test]
+    fn overrides_apply_and_impossible_people_are_refused() {
+        let o = SimOperatorOverrides {
+            delay_median_s: Some(1.5),
+            lapse_p: Some(0.0),
+            max_hold: Some(30),
+            ..Default::default()
+        };
+        let p = Preset::Inconsistent.params().with_overrides(&o).unwrap();
+        assert_eq!(p.reaction.median_s, 1.5);
+        assert_eq!(p.reaction.lapse_p, 0.0);
+        assert_eq!(p.max_hold, 30);
+        // Untouched keys keep the preset's values.
+        assert_eq!(p.reaction.judge_s, 2.2);
+        for (o, key) in [
+            (
+                SimOperatorOverrides {
+                    delay_sigma: Some(-0.1),
+                    ..Default::default()
+                },
+                "delay_sigma",
+            ),
+            (
+                SimOperatorOverrides {
+                    delay_judge_s: Some(f64::NAN),
+                    ..Default::default()
+                },
+                "delay_judge_s",
+            ),
+            (
+                SimOperatorOverrides {
+                    lapse_min_s: Some(9.0),
+                    ..Default::default()
+                },
+                "lapse_min_s",
+            ),
+            (
+                SimOperatorOverrides {
+                    stall_steps: Some(0),
+                    ..Default::default()
+                },
+                "stall_steps",
+            ),
+        ] {
+            let err = Preset::Inconsistent
+                .params()
+                .with_overrides(&o)
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains(key), "{err}");
+        }
+    }
 
     fn spec() -> TaskSpec {
         *simhost::task::build(TaskId::PickCube).unwrap().1.spec()
