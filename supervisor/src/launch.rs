@@ -551,6 +551,18 @@ pub fn progress_line(b: &Beats, wall_s: f64) -> String {
 }
 
 /// `gains status`: the live processes of a run, their counters, rates and weight versions.
+/// The kernel's list of CPUs a process may run on (`Cpus_allowed_list`), "?" if unknown.
+fn cpus_of_pid(pid: u32) -> String {
+    std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))
+                .map(|v| v.trim().to_string())
+        })
+        .unwrap_or_else(|| "?".into())
+}
+
 pub fn status(run_dir: &Path, listen: Duration) -> Result<String> {
     let cfg = RunConfig::load(&run_dir.join("config.toml"))?;
     let bus = Bus::<ipc::Service>::new(&cfg.run.prefix, &format!("status-{}", std::process::id()))?;
@@ -575,7 +587,13 @@ pub fn status(run_dir: &Path, listen: Duration) -> Result<String> {
         };
         let f = first[r as usize].unwrap_or(h);
         let dt = (h.t_ns.saturating_sub(f.t_ns)) as f64 * 1e-9;
-        out += &format!("  {:<9} pid {:<7} beat #{:<6}", r.name(), h.pid, h.seq);
+        out += &format!(
+            "  {:<9} pid {:<7} cpus {:<5} beat #{:<6}",
+            r.name(),
+            h.pid,
+            cpus_of_pid(h.pid),
+            h.seq
+        );
         for (i, name) in shm_schema::counter_names(r).iter().enumerate() {
             if name.is_empty() {
                 continue;

@@ -412,7 +412,13 @@ fn realtime_watchdog_holds_within_two_periods_of_a_stalled_actor() {
 fn status_shows_every_process_of_a_live_run() {
     let dir = run_dir("status");
     let cfg = write_config(&dir, "");
-    let mut child = spawn_long_run(&dir, &cfg, &[]);
+    let two_cpus = std::thread::available_parallelism().map_or(1, |n| n.get()) >= 2;
+    let placement: &[&str] = if two_cpus {
+        &["--placement", "split"]
+    } else {
+        &[]
+    };
+    let mut child = spawn_long_run(&dir, &cfg, placement);
     let rc = wait_config(&dir, &mut child);
     {
         let bus = Bus::<ipc::Service>::new(&rc.run.prefix, "test-status").unwrap();
@@ -443,6 +449,28 @@ fn status_shows_every_process_of_a_live_run() {
             .unwrap_or_else(|| panic!("no line for {}: {text}", r.name()));
         assert!(line.contains(" pid "), "{line}");
         assert!(!line.contains("no heartbeat"), "{line}");
+        assert!(
+            line.contains(" cpus ") && !line.contains("cpus ?"),
+            "{line}"
+        );
+    }
+    if two_cpus {
+        // Split placement: the learner's CPUs are not the control path's.
+        let cpus = |role: &str| {
+            let line = text
+                .lines()
+                .find(|l| l.trim_start().starts_with(role))
+                .unwrap();
+            line.split(" cpus ")
+                .nth(1)
+                .unwrap()
+                .split_whitespace()
+                .next()
+                .unwrap()
+                .to_string()
+        };
+        assert_eq!(cpus("actor"), cpus("simhost"), "{text}");
+        assert_ne!(cpus("actor"), cpus("learner"), "{text}");
     }
     assert!(text.contains("weights_version="), "{text}");
     assert!(text.contains("seq_gaps="), "{text}");
