@@ -489,7 +489,8 @@ fn fill_counters(c: &mut [u64; 8], actor: &Actor, sent: u64, waits: u64) {
 mod tests {
     use super::*;
 
-    fn actor() -> Actor {
+    /// A small actor; `dense` as the task's reward mode.
+    fn actor_with(dense: bool) -> Actor {
         let cfg = AgentConfig {
             obs_dim: 4,
             act_dim: 2,
@@ -497,7 +498,11 @@ mod tests {
             hidden: 16,
             ..AgentConfig::default()
         };
-        Actor::new(cfg, false, 7).unwrap()
+        Actor::new(cfg, dense, 7).unwrap()
+    }
+
+    fn actor() -> Actor {
+        actor_with(false)
     }
 
     fn frame(episode: u64, step: u32, flags: u32, applied: Source) -> Frame {
@@ -605,14 +610,7 @@ mod tests {
 
     #[test]
     fn with_dense_rewards_an_operator_success_bootstraps_like_the_tasks() {
-        let cfg = AgentConfig {
-            obs_dim: 4,
-            act_dim: 2,
-            gripper_actions: 2,
-            hidden: 16,
-            ..AgentConfig::default()
-        };
-        let mut a = Actor::new(cfg, true, 7).unwrap();
+        let mut a = actor_with(true);
         let t = ended_by(&mut a, 0, Reason::OperatorSuccess);
         assert_eq!((t.reward, t.done), (0.0, 0));
         assert_ne!(t.flags & flags::SUCCESS, 0);
