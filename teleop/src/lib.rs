@@ -157,22 +157,32 @@ impl Operator for NoOperator {
 pub fn check_config(cfg: &shm_schema::config::RunConfig) -> Result<()> {
     let t = &cfg.teleop;
     gamepad::PadSettings::from_config(t)?;
-    match t.action_source.as_str() {
-        "expert" | "device" => {}
-        other => bail!("unknown teleop.action_source {other:?} (expert | device)"),
-    }
+    device_source(t)?;
     match t.operator.as_str() {
         "rule" | "none" | "keyboard" | "gamepad" => {}
         name if name.starts_with("sim-") => {
             let preset: operator::Preset = name.parse()?;
             preset.params().with_overrides(&t.sim)?;
         }
-        other => bail!(
-            "unknown operator {other:?} (rule | none | sim-ideal | sim-consistent | \
-             sim-inconsistent | keyboard | gamepad)"
-        ),
+        other => bail!(unknown_operator(other)),
     }
     Ok(())
+}
+
+fn unknown_operator(name: &str) -> String {
+    format!(
+        "unknown operator {name:?} (rule | none | sim-ideal | sim-consistent | \
+         sim-inconsistent | keyboard | gamepad)"
+    )
+}
+
+/// `teleop.action_source`: true when the device's own deltas are applied.
+fn device_source(t: &shm_schema::config::TeleopSection) -> Result<bool> {
+    match t.action_source.as_str() {
+        "expert" => Ok(false),
+        "device" => Ok(true),
+        other => bail!("unknown teleop.action_source {other:?} (expert | device)"),
+    }
 }
 
 pub fn operator_from_config(ctx: &RoleCtx) -> Result<Box<dyn Operator>> {
@@ -201,10 +211,7 @@ pub fn operator_from_config(ctx: &RoleCtx) -> Result<Box<dyn Operator>> {
                 t.action_source == "device",
             )?)
         }
-        other => bail!(
-            "unknown operator {other:?} (rule | none | sim-ideal | sim-consistent | \
-             sim-inconsistent | keyboard | gamepad)"
-        ),
+        other => bail!(unknown_operator(other)),
     })
 }
 
@@ -462,11 +469,7 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     let task: TaskId = ctx.cfg.run.task.parse().map_err(anyhow::Error::msg)?;
     let operator = operator_from_config(ctx)?;
     let interactive = operator.interactive();
-    let device_source = match ctx.cfg.teleop.action_source.as_str() {
-        "expert" => false,
-        "device" => true,
-        other => bail!("unknown teleop.action_source {other:?} (expert | device)"),
-    };
+    let device_source = device_source(&ctx.cfg.teleop)?;
     let log = OperatorLog::create(&ctx.run_dir.join("operator.csv"))?;
     let mut teleop = Teleop::new(task, operator)?
         .with_device_source(device_source)
