@@ -442,9 +442,7 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
                     .send_copy(m)
                     .map_err(|e| anyhow::anyhow!("sending an action: {e:?}"))?;
                 let _ = watchdog.notify();
-                // On a shared control core the watchdog runs now, before the bookkeeping
-                // below (transition delivery, a cross-core wake of the learner).
-                std::thread::yield_now();
+                shm_schema::hand_off();
                 answered = Some(f.id);
                 frame = None;
                 acted = true;

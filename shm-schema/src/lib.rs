@@ -987,6 +987,13 @@ pub fn wait<S: Service>(l: &Listener<S>, timeout: Duration) -> Result<bool, Sche
     }
 }
 
+/// Called right after a notify on the control path: on a control core shared by the chain
+/// (split placement) the role just woken runs now, ahead of the caller's bookkeeping
+/// (README, Runtime: loop p50 247 -> 148 us with the hand-offs). Elsewhere it costs a syscall.
+pub fn hand_off() {
+    std::thread::yield_now();
+}
+
 /// Removes the shared-memory resources of every dead gains node (a crashed run). Returns how
 /// many dead nodes were cleaned.
 pub fn clean_stale() -> Result<usize, SchemaError> {

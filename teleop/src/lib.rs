@@ -490,8 +490,7 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
         for n in &readers {
             let _ = n.notify();
         }
-        // On a shared control core the actor and watchdog run now, ahead of our bookkeeping.
-        std::thread::yield_now();
+        shm_schema::hand_off();
         Ok(())
     };
     while !ctx.stopping() {

@@ -724,8 +724,7 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> anyhow::Result<()> {
     let send = |c: Command| -> anyhow::Result<()> {
         commands.send_copy(c).map_err(ipc_err("sending command"))?;
         wake_simhost.notify().map_err(ipc_err("waking simhost"))?;
-        // On a shared control core the plant steps now, ahead of our bookkeeping.
-        std::thread::yield_now();
+        shm_schema::hand_off();
         Ok(())
     };
 
