@@ -162,18 +162,23 @@ pub struct Supervise {
     pub on_tick: Option<Box<TickFn>>,
 }
 
-/// CPUs the supervisor itself may run on (its affinity mask), ascending.
-pub fn allowed_cpus() -> Result<Vec<usize>> {
+/// CPUs process `pid` may run on (0 = this one), ascending.
+fn cpus_of(pid: i32) -> Result<Vec<usize>> {
     // SAFETY: a zeroed cpu_set_t is a valid empty set; sched_getaffinity fills it.
     let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
     let rc =
-        unsafe { libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) };
+        unsafe { libc::sched_getaffinity(pid, std::mem::size_of::<libc::cpu_set_t>(), &mut set) };
     if rc != 0 {
-        bail!("sched_getaffinity: {}", std::io::Error::last_os_error());
+        bail!("sched_getaffinity({pid}): {}", std::io::Error::last_os_error());
     }
     Ok((0..libc::CPU_SETSIZE as usize)
         .filter(|&c| unsafe { libc::CPU_ISSET(c, &set) })
         .collect())
+}
+
+/// CPUs the supervisor itself may run on (its affinity mask), ascending.
+pub fn allowed_cpus() -> Result<Vec<usize>> {
+    cpus_of(0)
 }
 
 /// Where the roles run under split placement.
@@ -551,16 +556,12 @@ pub fn progress_line(b: &Beats, wall_s: f64) -> String {
 }
 
 /// `gains status`: the live processes of a run, their counters, rates and weight versions.
-/// The kernel's list of CPUs a process may run on (`Cpus_allowed_list`), "?" if unknown.
+/// A process's CPUs for `gains status` ("0,1"), "?" if unknown.
 fn cpus_of_pid(pid: u32) -> String {
-    std::fs::read_to_string(format!("/proc/{pid}/status"))
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))
-                .map(|v| v.trim().to_string())
-        })
-        .unwrap_or_else(|| "?".into())
+    match cpus_of(pid as i32) {
+        Ok(v) => v.iter().map(|c| c.to_string()).collect::<Vec<_>>().join(","),
+        Err(_) => "?".into(),
+    }
 }
 
 pub fn status(run_dir: &Path, listen: Duration) -> Result<String> {
