@@ -169,7 +169,10 @@ fn cpus_of(pid: i32) -> Result<Vec<usize>> {
     let rc =
         unsafe { libc::sched_getaffinity(pid, std::mem::size_of::<libc::cpu_set_t>(), &mut set) };
     if rc != 0 {
-        bail!("sched_getaffinity({pid}): {}", std::io::Error::last_os_error());
+        bail!(
+            "sched_getaffinity({pid}): {}",
+            std::io::Error::last_os_error()
+        );
     }
     Ok((0..libc::CPU_SETSIZE as usize)
         .filter(|&c| unsafe { libc::CPU_ISSET(c, &set) })
@@ -559,7 +562,11 @@ pub fn progress_line(b: &Beats, wall_s: f64) -> String {
 /// A process's CPUs for `gains status` ("0,1"), "?" if unknown.
 fn cpus_of_pid(pid: u32) -> String {
     match cpus_of(pid as i32) {
-        Ok(v) => v.iter().map(|c| c.to_string()).collect::<Vec<_>>().join(","),
+        Ok(v) => v
+            .iter()
+            .map(|c| c.to_string())
+            .collect::<Vec<_>>()
+            .join(","),
         Err(_) => "?".into(),
     }
 }

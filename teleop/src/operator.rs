@@ -562,6 +562,18 @@ mod tests {
         *simhost::task::build(TaskId::PickCube).unwrap().1.spec()
     }
 
+    /// An ideal operator (no deviation cue) that has seen an episode's first frame, the
+    /// workspace, and a frame to go on with (flags cleared).
+    fn watching_ideal() -> (SimOperator, simhost::safety::Workspace, Frame) {
+        let p = no_deviation(Preset::Ideal.params());
+        let mut o = SimOperator::new(p, spec(), 1);
+        let w = spec().safety.workspace;
+        let mut f = frame(0, 0.0, frame::FIRST, Source::None);
+        o.decide(&f, &[]);
+        f.flags = 0;
+        (o, w, f)
+    }
+
     fn frame(step: u32, dense: f32, flags: u32, src: Source) -> Frame {
         let mut f = Frame::zeroed();
         f.id.step = step;
@@ -664,12 +676,7 @@ mod tests {
 
     #[test]
     fn a_new_episode_is_not_an_imminent_violation() {
-        let p = no_deviation(Preset::Ideal.params());
-        let mut o = SimOperator::new(p, spec(), 1);
-        let w = spec().safety.workspace;
-        let mut f = frame(0, 0.0, frame::FIRST, Source::None);
-        o.decide(&f, &[]);
-        f.flags = 0;
+        let (mut o, w, mut f) = watching_ideal();
         f.id.step = 1;
         f.facts.tcp_min[0] = w.max[0] - 0.1;
         f.facts.tcp_max[0] = w.max[0] - 0.1;
@@ -685,12 +692,7 @@ mod tests {
 
     #[test]
     fn heading_down_to_the_table_is_not_an_imminent_violation() {
-        let p = no_deviation(Preset::Ideal.params());
-        let mut o = SimOperator::new(p, spec(), 1);
-        let w = spec().safety.workspace;
-        let mut f = frame(0, 0.0, frame::FIRST, Source::None);
-        o.decide(&f, &[]);
-        f.flags = 0;
+        let (mut o, w, mut f) = watching_ideal();
         // 3 cm a step down, 3 cm above the floor: grasping, not a danger.
         for (s, z) in [(1u32, 0.09), (2, 0.06), (3, 0.03)] {
             f.id.step = s;
