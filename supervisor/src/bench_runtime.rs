@@ -97,11 +97,12 @@ pub fn bench_config(o: &BenchOptions) -> Result<RunConfig> {
 
 /// Loop and weights default to the real-time layout: the control path on one CPU, the
 /// learner on the rest (when there are two CPUs to split).
-fn latency_placement(cfg: &mut RunConfig, o: &BenchOptions) -> Result<()> {
+fn latency_config(o: &BenchOptions) -> Result<RunConfig> {
+    let mut cfg = bench_config(o)?;
     if o.placement.is_none() && launch::allowed_cpus()?.len() >= 2 {
         cfg.supervisor.cpu_placement = CpuPlacement::Split;
     }
-    Ok(())
+    Ok(cfg)
 }
 
 /// What a bench config's placement resolves to, for the report.
@@ -220,8 +221,7 @@ fn load_avg() -> f64 {
 }
 
 fn loop_run(o: &BenchOptions, name: &str, loaded: bool) -> Result<(Percentiles, f64)> {
-    let mut cfg = bench_config(o)?;
-    latency_placement(&mut cfg, o)?;
+    let mut cfg = latency_config(o)?;
     if loaded {
         busy_learner(&mut cfg);
     } else {
@@ -243,9 +243,7 @@ fn loop_run(o: &BenchOptions, name: &str, loaded: bool) -> Result<(Percentiles, 
 
 /// `gains bench loop`.
 pub fn bench_loop(o: &BenchOptions) -> Result<serde_json::Value> {
-    let mut probe = bench_config(o)?;
-    latency_placement(&mut probe, o)?;
-    let placement = placement_json(&probe)?;
+    let placement = placement_json(&latency_config(o)?)?;
     println!(
         "control-step round trip (frame published -> vetted command in simhost), {} {} steps per run, first {} left out, placement {placement}",
         o.task, o.steps, o.skip
@@ -283,8 +281,7 @@ pub fn bench_loop(o: &BenchOptions) -> Result<serde_json::Value> {
 
 /// `gains bench weights`.
 pub fn bench_weights(o: &BenchOptions) -> Result<serde_json::Value> {
-    let mut cfg = bench_config(o)?;
-    latency_placement(&mut cfg, o)?;
+    let mut cfg = latency_config(o)?;
     let placement = placement_json(&cfg)?;
     // Training from a short warm-up, the actor not paced by the learner: the learner
     // publishes as fast as it updates while the control loop runs beside it.
