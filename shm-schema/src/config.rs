@@ -41,6 +41,8 @@ pub struct RunSection {
     pub mode: Mode,
     /// sparse | sparse-time-penalty | dense
     pub reward: String,
+    /// How widely resets scatter the objects: standard (the paper's benchmark) | wide.
+    pub spread: String,
     /// Disturbances in training episodes.
     pub disturb: bool,
     /// Benchmarks: simhost records each control step's round trip (frame published →
@@ -66,6 +68,7 @@ impl Default for RunSection {
             steps: 5000,
             mode: Mode::Lockstep,
             reward: "sparse".into(),
+            spread: "standard".into(),
             disturb: false,
             record_latency: false,
             episode_len: 0,

@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::safety::{SafetyFacts, Violation};
 use crate::sim::{Sim, SimError};
-use crate::task::{self, DisturbanceKind, MAX_ACTION_DIM, Task, TaskId, TaskSpec};
+use crate::task::{self, DisturbanceKind, MAX_ACTION_DIM, Spread, Task, TaskId, TaskSpec};
 
 /// Paper: +10 for success, -1 for a safety violation (and for the step before an
 /// intervention, which the actor adds), 0 otherwise; -0.05 per step on real robots.
@@ -44,6 +44,8 @@ pub struct EnvConfig {
     pub episode_len: Option<u32>,
     /// Replace the task's N_interv (segments per episode).
     pub n_interv: Option<u32>,
+    /// How widely resets scatter the objects.
+    pub spread: Spread,
 }
 
 impl EnvConfig {
@@ -57,6 +59,7 @@ impl EnvConfig {
             noise_std: 0.6,
             episode_len: None,
             n_interv: None,
+            spread: Spread::Standard,
         }
     }
 }
@@ -211,7 +214,8 @@ impl Env {
     pub fn reset_with_seed(&mut self, episode_seed: u64) -> &[f32] {
         self.rng = ChaCha8Rng::seed_from_u64(episode_seed);
         self.sim.reset_home();
-        self.task.reset(&mut self.sim, &mut self.rng);
+        self.task
+            .reset(&mut self.sim, &mut self.rng, self.cfg.spread);
         self.sim.forward();
         self.step = 0;
         self.done = false;

@@ -15,6 +15,10 @@ pub struct ExpertReport {
     pub mean_episode_len: f64,
     /// Episodes that ended in a safety violation.
     pub violations: u32,
+    /// The same, by the rule that ended them.
+    pub violations_by_rule: std::collections::BTreeMap<&'static str, u32>,
+    /// How widely resets scattered the objects.
+    pub spread: &'static str,
     /// Episodes in which the disturbance fired.
     pub disturbed_episodes: u32,
 }
@@ -24,6 +28,7 @@ pub fn run_expert(cfg: EnvConfig, episodes: u32) -> Result<ExpertReport, SimErro
     let mut env = Env::new(cfg)?;
     let mut action = vec![0.0f32; env.spec().action.dim()];
     let (mut successes, mut violations, mut disturbed_eps, mut steps) = (0u32, 0u32, 0u32, 0u64);
+    let mut by_rule = std::collections::BTreeMap::new();
     for _ in 0..episodes {
         env.reset();
         let mut disturbed = false;
@@ -37,6 +42,9 @@ pub fn run_expert(cfg: EnvConfig, episodes: u32) -> Result<ExpertReport, SimErro
                 steps += out.step as u64;
                 successes += u32::from(out.success);
                 violations += u32::from(out.violation.is_some());
+                if let Some(v) = out.violation {
+                    *by_rule.entry(v.name()).or_insert(0) += 1;
+                }
                 break;
             }
         }
@@ -51,6 +59,8 @@ pub fn run_expert(cfg: EnvConfig, episodes: u32) -> Result<ExpertReport, SimErro
         success_rate: successes as f64 / n,
         mean_episode_len: steps as f64 / n,
         violations,
+        violations_by_rule: by_rule,
+        spread: cfg.spread.name(),
         disturbed_episodes: disturbed_eps,
     })
 }

@@ -10,7 +10,7 @@ pub mod task;
 pub mod tasks;
 
 pub use env::{Env, EnvConfig, RewardMode, StepOutcome};
-pub use task::{TaskId, TaskSpec};
+pub use task::{Spread, TaskId, TaskSpec};
 pub mod bench;
 pub mod expert;
 pub mod process;

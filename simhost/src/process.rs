@@ -212,6 +212,7 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     let task: TaskId = rc.task.parse().map_err(anyhow::Error::msg)?;
     let mut env_cfg = EnvConfig::new(task, rc.seed);
     env_cfg.reward = parse_reward(&rc.reward)?;
+    env_cfg.spread = rc.spread.parse().map_err(anyhow::Error::msg)?;
     env_cfg.disturb = rc.disturb;
     env_cfg.episode_len = (rc.episode_len > 0).then_some(rc.episode_len);
     env_cfg.n_interv = (rc.n_interv > 0).then_some(rc.n_interv);

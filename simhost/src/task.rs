@@ -160,11 +160,52 @@ pub enum DisturbanceKind {
     RopeContact,
 }
 
+/// How widely a reset scatters the objects.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Spread {
+    /// The paper's benchmark. Pick-Cube: gym-hil's own randomisation
+    /// (`random_block_position`: x in [0.3, 0.5], y in [-0.15, 0.15] m, no yaw); the paper's
+    /// Pick-Cube state (q, qd, p_tcp, g) is gym-hil's and observes no cube pose.
+    #[default]
+    Standard,
+    /// Harder than the paper. Pick-Cube: x in [0.35, 0.55], y in [-0.12, 0.12] m and yaw in
+    /// [-0.7, 0.7] rad, so a grasp must also turn the gripper.
+    Wide,
+}
+
+impl Spread {
+    pub fn name(self) -> &'static str {
+        match self {
+            Spread::Standard => "standard",
+            Spread::Wide => "wide",
+        }
+    }
+}
+
+impl std::str::FromStr for Spread {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "standard" => Ok(Spread::Standard),
+            "wide" => Ok(Spread::Wide),
+            _ => Err(format!("unknown spread {s:?} (standard | wide)")),
+        }
+    }
+}
+
+impl std::fmt::Display for Spread {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 pub trait Task: Send {
     fn spec(&self) -> &TaskSpec;
 
-    /// Places the objects for a new episode; the robot is already at home.
-    fn reset(&mut self, sim: &mut Sim, rng: &mut ChaCha8Rng);
+    /// Places the objects for a new episode; the robot is already at home. Tasks whose
+    /// objects the observation shows in full ignore `spread`.
+    fn reset(&mut self, sim: &mut Sim, rng: &mut ChaCha8Rng, spread: Spread);
 
     /// Controller target for a (validated, possibly disturbed) action. Disturbed continuous
     /// components may exceed 1 (the rope's motion x2).

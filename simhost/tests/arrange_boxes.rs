@@ -104,7 +104,7 @@ fn initial_states_are_not_successes_and_keep_boxes_apart() {
     for seed in 0..20 {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         sim.reset_home();
-        task.reset(&mut sim, &mut rng);
+        task.reset(&mut sim, &mut rng, simhost::Spread::Standard);
         sim.forward();
         let mut obs = vec![0.0; SPEC.obs_dim()];
         task.observe(&sim, &mut obs);
@@ -124,7 +124,7 @@ fn dense_reward_rises_with_progress() {
     let (mut sim, mut task) = build();
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     sim.reset_home();
-    task.reset(&mut sim, &mut rng);
+    task.reset(&mut sim, &mut rng, simhost::Spread::Standard);
     sim.forward();
     let mut obs = vec![0.0; SPEC.obs_dim()];
     task.observe(&sim, &mut obs);

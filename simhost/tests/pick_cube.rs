@@ -78,3 +78,52 @@ fn disturbance_fires_and_the_expert_recovers() {
     assert_eq!(r.disturbed_episodes, 10, "{r:?}");
     assert!(r.success_rate >= 0.7, "{r:?}");
 }
+
+/// The cube's (x, y, yaw) after each of `n` resets.
+fn cube_poses(spread: simhost::Spread, n: usize) -> Vec<(f32, f32, f32)> {
+    let mut cfg = EnvConfig::new(TaskId::PickCube, 7);
+    cfg.spread = spread;
+    let mut e = Env::new(cfg).unwrap();
+    let (p, q) = (offset(e.spec(), "p_cube"), offset(e.spec(), "q_cube"));
+    (0..n)
+        .map(|_| {
+            let o = e.reset();
+            // q_cube is (w, x, y, z); a rotation about z only has x = y = 0.
+            let (w, z) = (o[q], o[q + 3]);
+            (o[p], o[p + 1], 2.0 * z.atan2(w))
+        })
+        .collect()
+}
+
+#[test]
+fn standard_spread_is_gym_hils_block_area_without_yaw_and_wide_is_wider() {
+    let std = cube_poses(simhost::Spread::Standard, 200);
+    for &(x, y, yaw) in &std {
+        assert!(
+            (0.3..=0.5).contains(&x) && (-0.15..=0.15).contains(&y),
+            "{x} {y}"
+        );
+        assert!(yaw.abs() < 1e-3, "yaw {yaw}");
+    }
+    // The draws cover the area, not one corner of it.
+    assert!(std.iter().any(|p| p.0 < 0.33) && std.iter().any(|p| p.0 > 0.47));
+    assert!(std.iter().any(|p| p.1 < -0.12) && std.iter().any(|p| p.1 > 0.12));
+    let wide = cube_poses(simhost::Spread::Wide, 200);
+    for &(x, y, yaw) in &wide {
+        assert!(
+            (0.35..=0.55).contains(&x) && (-0.12..=0.12).contains(&y),
+            "{x} {y}"
+        );
+        assert!(yaw.abs() <= 0.7 + 1e-3, "yaw {yaw}");
+    }
+    assert!(wide.iter().any(|p| p.2 < -0.5) && wide.iter().any(|p| p.2 > 0.5));
+}
+
+#[test]
+fn expert_solves_the_wide_spread_too() {
+    let mut cfg = EnvConfig::new(TaskId::PickCube, 4321);
+    cfg.spread = simhost::Spread::Wide;
+    let r = run_expert(cfg, 10).unwrap();
+    assert!(r.success_rate >= 0.9, "{r:?}");
+    assert_eq!(r.violations, 0);
+}

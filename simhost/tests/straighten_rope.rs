@@ -85,7 +85,11 @@ fn resets_are_unsolved_but_solvable_and_seeded() {
     let (mut sim, mut task) = build();
     for seed in 0..30 {
         sim.reset_home();
-        task.reset(&mut sim, &mut ChaCha8Rng::seed_from_u64(seed));
+        task.reset(
+            &mut sim,
+            &mut ChaCha8Rng::seed_from_u64(seed),
+            simhost::Spread::Standard,
+        );
         let (dev, span) = metrics(task.as_ref(), &sim);
         assert!(dev >= 0.03 - 1e-6, "seed {seed}: dev {dev}");
         assert!(span >= 0.93 * ROPE_LEN - 1e-3, "seed {seed}: span {span}");
@@ -96,7 +100,11 @@ fn resets_are_unsolved_but_solvable_and_seeded() {
 #[test]
 fn dense_reward_rises_with_progress_only() {
     let (mut sim, mut task) = build();
-    task.reset(&mut sim, &mut ChaCha8Rng::seed_from_u64(1));
+    task.reset(
+        &mut sim,
+        &mut ChaCha8Rng::seed_from_u64(1),
+        simhost::Spread::Standard,
+    );
     straight(&mut sim, 0.04);
     task.evaluate(&sim);
     straight(&mut sim, 0.03);

@@ -16,7 +16,7 @@ use anyhow::{Context, Result, bail};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
-use simhost::{Env, EnvConfig, RewardMode, TaskId};
+use simhost::{Env, EnvConfig, RewardMode, Spread, TaskId};
 
 /// The built-in "expert takes over when there is no progress" rule (HIL-RM protocol: the
 /// expert provides the action; the rule decides when).
@@ -35,6 +35,8 @@ pub struct TrainOptions {
     pub seed: u64,
     pub steps: u64,
     pub reward: RewardMode,
+    /// How widely resets scatter the objects (training and evaluation alike).
+    pub spread: Spread,
     pub intervention: Option<InterventionRule>,
     pub warmup: u64,
     pub utd: u32,
@@ -174,7 +176,10 @@ fn to_env_action(d: &agents::Decision, out: &mut [f32]) {
 }
 
 fn snapshot_policy(agent: &Agent, seed: u64) -> Result<Policy> {
-    Ok(Policy::new(agent.config(), agent.weights()?, seed)?)
+    // No random gripper flips: an exploring evaluation shows the candidates' selection alone.
+    let mut cfg = agent.config().clone();
+    cfg.gripper_epsilon = 0.0;
+    Ok(Policy::new(&cfg, agent.weights()?, seed)?)
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -189,10 +194,17 @@ pub struct EvalReport {
 }
 
 /// Evaluates a run directory's newest checkpoint (multi-process or in-process run):
-/// deterministic policy, no intervention, safety enforced.
-pub fn evaluate_run(run: &Path, trials: u32, seed: u64, disturb: bool) -> Result<EvalReport> {
+/// deterministic policy (`Mode::Eval`; `Mode::Explore` acts as in training, for diagnosis),
+/// no intervention, safety enforced.
+pub fn evaluate_run(
+    run: &Path,
+    trials: u32,
+    seed: u64,
+    disturb: bool,
+    mode: Mode,
+) -> Result<EvalReport> {
     let ck = run.join("checkpoints").join("latest.safetensors");
-    evaluate_checkpoint(run, &ck, trials, seed, disturb)
+    evaluate_checkpoint(run, &ck, trials, seed, disturb, mode)
 }
 
 /// The learning curve of a run: each `checkpoints/step_<N>.safetensors` snapshot evaluated
@@ -216,7 +228,12 @@ pub fn evaluate_curve(run: &Path, trials: u32, seed: u64) -> Result<Vec<(u64, Ev
     snaps.sort();
     snaps
         .into_iter()
-        .map(|(step, p)| Ok((step, evaluate_checkpoint(run, &p, trials, seed, false)?)))
+        .map(|(step, p)| {
+            Ok((
+                step,
+                evaluate_checkpoint(run, &p, trials, seed, false, Mode::Eval)?,
+            ))
+        })
         .collect()
 }
 
@@ -226,6 +243,7 @@ pub fn evaluate_checkpoint(
     trials: u32,
     seed: u64,
     disturb: bool,
+    mode: Mode,
 ) -> Result<EvalReport> {
     let cfg_path = run.join("config.toml");
     let text = std::fs::read_to_string(&cfg_path)
@@ -237,6 +255,13 @@ pub fn evaluate_checkpoint(
         .find_map(|s| table.get(*s)?.get("task")?.as_str())
         .context("the run's config names no task")?;
     let task: TaskId = task.parse().map_err(anyhow::Error::msg)?;
+    // Runs made before `spread` existed used the wide layout.
+    let spread: Spread = ["run", "train"]
+        .iter()
+        .find_map(|s| table.get(*s)?.get("spread")?.as_str())
+        .unwrap_or("wide")
+        .parse()
+        .map_err(anyhow::Error::msg)?;
     let agent_table = table
         .get("agent")
         .and_then(|a| a.as_table())
@@ -246,11 +271,17 @@ pub fn evaluate_checkpoint(
     agent
         .load(ck)
         .with_context(|| format!("loading {}", ck.display()))?;
-    evaluate_with(&agent, task, seed, trials, disturb)
+    evaluate_with(&agent, task, spread, seed, trials, disturb, mode)
 }
 
-fn evaluate(agent: &Agent, task: TaskId, seed: u64, trials: u32) -> Result<(f64, f64, f64)> {
-    let e = evaluate_with(agent, task, seed, trials, false)?;
+fn evaluate(
+    agent: &Agent,
+    task: TaskId,
+    spread: Spread,
+    seed: u64,
+    trials: u32,
+) -> Result<(f64, f64, f64)> {
+    let e = evaluate_with(agent, task, spread, seed, trials, false, Mode::Eval)?;
     Ok((e.success_rate, e.violation_rate, e.mean_episode_len))
 }
 
@@ -268,12 +299,15 @@ pub struct EpisodeTrace {
 fn evaluate_with(
     agent: &Agent,
     task: TaskId,
+    spread: Spread,
     seed: u64,
     trials: u32,
     disturb: bool,
+    mode: Mode,
 ) -> Result<EvalReport> {
     let mut policy = snapshot_policy(agent, seed)?;
     let mut cfg = EnvConfig::new(task, seed);
+    cfg.spread = spread;
     cfg.reward = RewardMode::Sparse;
     cfg.disturb = disturb;
     let mut env = Env::new(cfg)?;
@@ -285,7 +319,7 @@ fn evaluate_with(
         policy.new_episode();
         let (mut max_dense, mut changes, mut last_grip) = (f32::MIN, 0u32, None);
         loop {
-            let d = policy.act(&obs, Mode::Eval)?;
+            let d = policy.act(&obs, mode)?;
             to_env_action(&d, &mut action);
             if let Some(&g) = action.get(n_cont) {
                 changes += u32::from(last_grip.is_some_and(|l| l != g));
@@ -350,6 +384,7 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
     std::fs::create_dir_all(&opt.out).with_context(|| format!("creating {}", opt.out.display()))?;
     let mut env_cfg = EnvConfig::new(opt.task, opt.seed);
     env_cfg.reward = opt.reward;
+    env_cfg.spread = opt.spread;
     let mut env = Env::new(env_cfg)?;
     let spec = *env.spec();
     let n_cont = spec.action.continuous.len();
@@ -511,6 +546,7 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                 let (sr, vr, len) = evaluate(
                     &agent,
                     opt.task,
+                    opt.spread,
                     opt.seed.wrapping_add(1_000_003),
                     opt.eval_trials,
                 )?;
@@ -604,13 +640,14 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
 fn write_config(opt: &TrainOptions, agent: &AgentConfig) -> Result<()> {
     let train = format!(
         "[train]\nmode = \"in-process\"\ntask = \"{}\"\nmethod = \"{}\"\nseed = {}\nsteps = {}\n\
-         reward = \"{:?}\"\noperator = \"{}\"\nwarmup = {}\nutd = {}\neval_every = {}\n\
+         reward = \"{:?}\"\nspread = \"{}\"\noperator = \"{}\"\nwarmup = {}\nutd = {}\neval_every = {}\n\
          eval_trials = {}\nsync_every = {}\nobs_norm = {}\n\n[agent]\n",
         opt.task,
         opt.method.as_str(),
         opt.seed,
         opt.steps,
         opt.reward,
+        opt.spread,
         opt.intervention.map_or("none".into(), |r| format!(
             "rule(patience {}, hold {})",
             r.patience, r.hold

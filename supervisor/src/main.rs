@@ -56,6 +56,10 @@ struct EvalArgs {
     /// changes): how the policy fails.
     #[arg(long)]
     episodes: bool,
+    /// Act as in training (GAINS: the best of N sampled candidates by the critics' lower
+    /// tail) instead of the deterministic policy: shows whether the actor lags its critics.
+    #[arg(long)]
+    explore: bool,
     #[arg(long)]
     json: bool,
 }
@@ -103,8 +107,14 @@ struct ExpertArgs {
     /// Apply the task's rule-based disturbance in every episode.
     #[arg(long)]
     disturb: bool,
+    #[arg(long, value_parser = parse_spread, default_value = "standard")]
+    spread: simhost::Spread,
     #[arg(long)]
     json: bool,
+}
+
+fn parse_spread(s: &str) -> Result<simhost::Spread, String> {
+    s.parse()
 }
 
 fn parse_method(s: &str) -> Result<agents::Method, String> {
@@ -198,6 +208,10 @@ struct TrainArgs {
     steps: Option<u64>,
     #[arg(long, value_enum)]
     reward: Option<RewardArg>,
+    /// How widely resets scatter the objects: standard (the paper's benchmark; Pick-Cube as
+    /// gym-hil) or wide (Pick-Cube: a wider area and a random yaw).
+    #[arg(long, value_parser = parse_spread)]
+    spread: Option<simhost::Spread>,
     #[arg(long, value_enum)]
     operator: Option<OperatorArg>,
     /// lockstep (the default) or realtime (the default, and the only mode, for --operator
@@ -442,6 +456,9 @@ fn resolve_config(a: &TrainArgs) -> Result<(shm_schema::config::RunConfig, PathB
     if let Some(x) = a.reward {
         r.reward = reward_name(x).into();
     }
+    if let Some(x) = a.spread {
+        r.spread = x.name().into();
+    }
     if let Some(m) = a.mode {
         r.mode = match m {
             ModeArg::Lockstep => Mode::Lockstep,
@@ -483,6 +500,10 @@ fn resolve_config(a: &TrainArgs) -> Result<(shm_schema::config::RunConfig, PathB
     let task: TaskId = cfg.run.task.parse().map_err(anyhow::Error::msg)?;
     let method = parse_method(&cfg.run.method).map_err(anyhow::Error::msg)?;
     simhost::process::parse_reward(&cfg.run.reward)?;
+    cfg.run
+        .spread
+        .parse::<simhost::Spread>()
+        .map_err(|e| anyhow::anyhow!("[run] spread: {e}"))?;
     teleop::check_config(&cfg)?;
     launch::placement(&cfg, &launch::allowed_cpus()?)?;
     // The agent for this task, then whatever the config file set in [agent].
@@ -588,7 +609,13 @@ fn train(a: TrainArgs) -> Result<()> {
         report["curve"] = serde_json::to_value(&curve)?;
     }
     if trials > 0 {
-        let e = inprocess::evaluate_run(&out, trials, seed.wrapping_add(1_000_003), false)?;
+        let e = inprocess::evaluate_run(
+            &out,
+            trials,
+            seed.wrapping_add(1_000_003),
+            false,
+            agents::Mode::Eval,
+        )?;
         println!(
             "evaluation ({} trials, deterministic, no intervention): success {:.1} %, violations {:.1} %, mean episode length {:.1}",
             e.trials,
@@ -677,7 +704,17 @@ fn eval(a: EvalArgs) -> Result<()> {
         print_curve(&a.run, a.trials, a.seed)?;
         return Ok(());
     }
-    let e = inprocess::evaluate_run(&a.run, a.trials, a.seed, a.disturb)?;
+    let e = inprocess::evaluate_run(
+        &a.run,
+        a.trials,
+        a.seed,
+        a.disturb,
+        if a.explore {
+            agents::Mode::Explore
+        } else {
+            agents::Mode::Eval
+        },
+    )?;
     for (i, t) in e.episodes.iter().enumerate().filter(|_| a.episodes) {
         println!(
             "episode {i:3}: {:>3} steps, {:<16} best progress {:.3}, final {:.3}, gripper changes {}",
@@ -759,6 +796,7 @@ fn train_in_process(a: TrainArgs) -> Result<()> {
         seed,
         steps: a.steps.unwrap_or(20_000),
         reward: reward_mode(a.reward.unwrap_or(RewardArg::Sparse)),
+        spread: a.spread.unwrap_or_default(),
         intervention: (a.operator.unwrap_or(OperatorArg::Rule) == OperatorArg::Rule).then_some(
             inprocess::InterventionRule {
                 patience: a.patience.unwrap_or(5),
@@ -859,6 +897,7 @@ fn bench_learner(a: BenchLearnerArgs) -> Result<()> {
 fn expert(a: ExpertArgs) -> Result<()> {
     let mut cfg = EnvConfig::new(a.task, a.seed);
     cfg.disturb = a.disturb;
+    cfg.spread = a.spread;
     let r = simhost::expert::run_expert(cfg, a.episodes)
         .with_context(|| format!("running the {} expert", a.task))?;
     println!(

@@ -211,7 +211,7 @@ fn keyboard_needs_real_time_and_a_terminal() {
 }
 
 #[test]
-fn a_bad_operator_or_placement_in_the_config_is_refused_before_anything_starts() {
+fn a_bad_operator_placement_or_spread_in_the_config_is_refused_before_anything_starts() {
     let dir = empty_dir("bad-config");
     for (file, needles) in [
         (
@@ -229,6 +229,10 @@ fn a_bad_operator_or_placement_in_the_config_is_refused_before_anything_starts()
         (
             "[supervisor]\ncpu_placement = \"split\"\ncontrol_cpus = [4096]\n",
             &["control_cpus names CPU 4096"][..],
+        ),
+        (
+            "[run]\nspread = \"huge\"\n",
+            &["[run] spread", "unknown spread \"huge\"", "standard | wide"][..],
         ),
     ] {
         let cfg = dir.join("bad.toml");

@@ -57,8 +57,8 @@ use rand_chacha::ChaCha8Rng;
 use crate::safety::{SafetyLimits, Workspace};
 use crate::sim::{PoseTarget, Sim, SimError};
 use crate::task::{
-    ActionSpec, DisturbanceKind, ObsField, POS_STEP, Reader, Task, TaskEval, TaskId, TaskSpec,
-    Writer, delta_target, field,
+    ActionSpec, DisturbanceKind, ObsField, POS_STEP, Reader, Spread, Task, TaskEval, TaskId,
+    TaskSpec, Writer, delta_target, field,
 };
 
 pub const SCENE: &str = r#"<mujoco model="arrange-boxes">
@@ -348,7 +348,7 @@ impl Task for ArrangeBoxes {
         &SPEC
     }
 
-    fn reset(&mut self, sim: &mut Sim, rng: &mut ChaCha8Rng) {
+    fn reset(&mut self, sim: &mut Sim, rng: &mut ChaCha8Rng, _spread: Spread) {
         let pos = sample_layout(rng).unwrap_or(FALLBACK.map(DVec2::from_array));
         let quarter = std::f64::consts::FRAC_PI_4;
         for (i, p) in pos.iter().enumerate() {

@@ -38,8 +38,8 @@ use rand_chacha::ChaCha8Rng;
 use crate::safety::{SafetyLimits, Workspace};
 use crate::sim::{GeomOwner, PoseTarget, Sim, SimError};
 use crate::task::{
-    ActionSpec, DisturbanceKind, ObsField, POS_STEP, ROT_STEP, Reader, Task, TaskEval, TaskId,
-    TaskSpec, Writer, delta_target, down_quat, field, privileged, rotation_between,
+    ActionSpec, DisturbanceKind, ObsField, POS_STEP, ROT_STEP, Reader, Spread, Task, TaskEval,
+    TaskId, TaskSpec, Writer, delta_target, down_quat, field, privileged, rotation_between,
 };
 
 /// Cabinet frame: origin at the bottom of the front face, +x into the cabinet (away from the
@@ -189,7 +189,7 @@ impl Task for OpenCabinet {
         &SPEC
     }
 
-    fn reset(&mut self, sim: &mut Sim, rng: &mut ChaCha8Rng) {
+    fn reset(&mut self, sim: &mut Sim, rng: &mut ChaCha8Rng, _spread: Spread) {
         let x = rng.random_range(0.66..0.72);
         let y = rng.random_range(-0.08..0.08);
         let z = rng.random_range(-0.01..0.02);

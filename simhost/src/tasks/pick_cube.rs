@@ -14,8 +14,8 @@ use rand_chacha::ChaCha8Rng;
 use crate::safety::{SafetyLimits, Workspace};
 use crate::sim::{PoseTarget, Sim, SimError};
 use crate::task::{
-    ActionSpec, DisturbanceKind, ObsField, POS_STEP, ROT_STEP, Reader, Task, TaskEval, TaskId,
-    TaskSpec, Writer, delta_target, down_quat, field, privileged, rotation_between,
+    ActionSpec, DisturbanceKind, ObsField, POS_STEP, ROT_STEP, Reader, Spread, Task, TaskEval,
+    TaskId, TaskSpec, Writer, delta_target, down_quat, field, privileged, rotation_between,
 };
 
 pub const SCENE: &str = r#"<mujoco model="pick-cube">
@@ -100,10 +100,19 @@ impl Task for PickCube {
         &SPEC
     }
 
-    fn reset(&mut self, sim: &mut Sim, rng: &mut ChaCha8Rng) {
-        let x = rng.random_range(0.35..0.55);
-        let y = rng.random_range(-0.12..0.12);
-        let yaw = rng.random_range(-0.7..0.7);
+    fn reset(&mut self, sim: &mut Sim, rng: &mut ChaCha8Rng, spread: Spread) {
+        let (x, y, yaw) = match spread {
+            Spread::Standard => (
+                rng.random_range(0.3..0.5),
+                rng.random_range(-0.15..0.15),
+                0.0,
+            ),
+            Spread::Wide => (
+                rng.random_range(0.35..0.55),
+                rng.random_range(-0.12..0.12),
+                rng.random_range(-0.7..0.7),
+            ),
+        };
         let pos = DVec3::new(x, y, HALF);
         // Name is fixed by SCENE, so this cannot fail.
         let _ = sim.set_free_joint(&self.cube_joint, pos, DQuat::from_rotation_z(yaw));

@@ -60,8 +60,8 @@ use rand_chacha::ChaCha8Rng;
 use crate::safety::{SafetyLimits, Workspace};
 use crate::sim::{GeomOwner, PoseTarget, Sim, SimError};
 use crate::task::{
-    ActionSpec, DisturbanceKind, ObsField, POS_STEP, Reader, Task, TaskEval, TaskId, TaskSpec,
-    Writer, delta_target, field, privileged,
+    ActionSpec, DisturbanceKind, ObsField, POS_STEP, Reader, Spread, Task, TaskEval, TaskId,
+    TaskSpec, Writer, delta_target, field, privileged,
 };
 
 /// Rope segments (capsule bodies); the rope has `N_SEG + 1` nodes.
@@ -306,7 +306,7 @@ impl Task for StraightenRope {
         &SPEC
     }
 
-    fn reset(&mut self, sim: &mut Sim, rng: &mut ChaCha8Rng) {
+    fn reset(&mut self, sim: &mut Sim, rng: &mut ChaCha8Rng, _spread: Spread) {
         let mut h = headings(rng);
         // Flatten the bend until the span is >= 0.93 L (pushing cannot pull the ends apart).
         let mean = h.iter().sum::<f64>() / N_SEG as f64;
