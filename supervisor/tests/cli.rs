@@ -144,6 +144,8 @@ fn in_process_training_runs_labels_interventions_and_checkpoints() {
             "4",
             "--seed",
             "4",
+            "--spread",
+            "wide",
             "--json",
             "--out",
         ])
@@ -169,6 +171,21 @@ fn in_process_training_runs_labels_interventions_and_checkpoints() {
     let config = std::fs::read_to_string(out.join("config.toml")).unwrap();
     assert!(config.contains("obs_norm = true"), "{config}");
     assert!(!config.contains("obs_scale = []"), "{config}");
+    assert!(config.contains("spread = \"wide\""), "{config}");
+    // The run evaluates on its own layout, with the deterministic or the exploring policy.
+    for extra in [&[][..], &["--explore"][..]] {
+        let e = gains()
+            .args(["eval", "--trials", "2", "--json", "--run"])
+            .arg(&out)
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(e.status.success(), "{}", String::from_utf8_lossy(&e.stderr));
+        let j = last_json_line(&e.stdout);
+        assert_eq!(j["trials"], 2, "{j}");
+        let rate = j["success_rate"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&rate), "{j}");
+    }
     // The expert's steps went to the intervention buffer too (header + records).
     let online = std::fs::metadata(out.join("buffers/online.buf"))
         .unwrap()
