@@ -1062,6 +1062,28 @@ pub struct PolicyWeights {
     pub bc: Option<MlpWeights>,
 }
 
+/// The five header words of a [`PolicyWeights::to_flat`] blob.
+struct FlatHeader {
+    version: u64,
+    critics: usize,
+    has_grip: bool,
+    has_bc: bool,
+}
+
+impl FlatHeader {
+    fn parse(v: &[f32]) -> Result<Self, Error> {
+        if v.len() < 5 {
+            return Err(Error::Input("policy weights: too short".into()));
+        }
+        Ok(Self {
+            version: v[0].to_bits() as u64 | ((v[1].to_bits() as u64) << 32),
+            critics: v[2].to_bits() as usize,
+            has_grip: v[3].to_bits() == 1,
+            has_bc: v[4].to_bits() == 1,
+        })
+    }
+}
+
 impl PolicyWeights {
     /// Flattens into one f32 slice for a shared-memory weights channel:
     /// `[version_lo, version_hi, n_critics, has_grip, has_bc]` (as f32 bit patterns) then each
@@ -1088,15 +1110,12 @@ impl PolicyWeights {
     /// Inverse of [`PolicyWeights::to_flat`] for an agent built from `cfg`.
     pub fn from_flat(cfg: &AgentConfig, v: &[f32]) -> Result<Self, Error> {
         let bad = |m: &str| Error::Input(format!("policy weights: {m}"));
-        if v.len() < 5 {
-            return Err(bad("too short"));
-        }
-        let version = v[0].to_bits() as u64 | ((v[1].to_bits() as u64) << 32);
-        let (m, has_grip, has_bc) = (
-            v[2].to_bits() as usize,
-            v[3].to_bits() == 1,
-            v[4].to_bits() == 1,
-        );
+        let FlatHeader {
+            version,
+            critics: m,
+            has_grip,
+            has_bc,
+        } = FlatHeader::parse(v)?;
         let (o, a, h) = (cfg.obs_dim, cfg.act_dim, cfg.hidden);
         let dims = |inp, out| crate::nn::MlpDims {
             inp,
@@ -1253,15 +1272,12 @@ impl Policy {
     /// one copy. The networks must have this policy's shapes.
     pub fn load_flat(&mut self, v: &[f32]) -> Result<(), Error> {
         let bad = |m: &str| Error::Input(format!("policy weights: {m}"));
-        if v.len() < 5 {
-            return Err(bad("too short"));
-        }
-        let version = v[0].to_bits() as u64 | ((v[1].to_bits() as u64) << 32);
-        let (m, has_grip, has_bc) = (
-            v[2].to_bits() as usize,
-            v[3].to_bits() == 1,
-            v[4].to_bits() == 1,
-        );
+        let FlatHeader {
+            version,
+            critics: m,
+            has_grip,
+            has_bc,
+        } = FlatHeader::parse(v)?;
         if m != self.w.critics.len()
             || has_grip != self.w.grip.is_some()
             || has_bc != self.w.bc.is_some()

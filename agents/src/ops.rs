@@ -570,27 +570,44 @@ impl InplaceOp2 for AdamOp<'_> {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> CResult<()> {
-        let Some((a, b)) = l1.contiguous_offsets() else {
-            bail!("adam: parameter must be contiguous")
-        };
         let g = slice(s2, l2, "adam grad")?;
-        let CpuStorage::F32(w) = s1 else {
-            bail!("adam: parameter must be f32")
-        };
-        let w = &mut w[a..b];
-        let mut st = self.state.borrow_mut();
-        let Moments { m, v } = &mut **st;
-        if g.len() != w.len() || m.len() != w.len() || v.len() != w.len() {
-            bail!(
-                "adam: sizes differ (w {}, g {}, m {})",
-                w.len(),
-                g.len(),
-                m.len()
-            )
-        }
-        adam_kernel(w, g, m, v, self.c);
-        Ok(())
+        adam_in_place(s1, l1, g, None, &self.state, self.c)
     }
+}
+
+/// The Adam step on the parameter in `s1` with the gradient `g0` (+ `g1`), after checking
+/// that parameter, gradients and moments have one length.
+fn adam_in_place(
+    s1: &mut CpuStorage,
+    l1: &Layout,
+    g0: &[f32],
+    g1: Option<&[f32]>,
+    state: &std::cell::RefCell<&mut Moments>,
+    c: AdamCoeffs,
+) -> CResult<()> {
+    let Some((a, b)) = l1.contiguous_offsets() else {
+        bail!("adam: parameter must be contiguous")
+    };
+    let CpuStorage::F32(w) = s1 else {
+        bail!("adam: parameter must be f32")
+    };
+    let w = &mut w[a..b];
+    let mut st = state.borrow_mut();
+    let Moments { m, v } = &mut **st;
+    let g1_len = g1.map_or(g0.len(), <[f32]>::len);
+    if [g0.len(), g1_len, m.len(), v.len()] != [w.len(); 4] {
+        bail!(
+            "adam: sizes differ (w {}, g {}, m {})",
+            w.len(),
+            g0.len(),
+            m.len()
+        )
+    }
+    match g1 {
+        None => adam_kernel(w, g0, m, v, c),
+        Some(g1) => adam_sum_kernel(w, g0, g1, m, v, c),
+    }
+    Ok(())
 }
 
 /// One Adam step (Kingma & Ba, as `torch.optim.Adam` without weight decay), in place.
@@ -637,27 +654,9 @@ impl InplaceOp3 for AdamSumOp<'_> {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> CResult<()> {
-        let Some((a, b)) = l1.contiguous_offsets() else {
-            bail!("adam: parameter must be contiguous")
-        };
         let g0 = slice(s2, l2, "adam grad")?;
         let g1 = slice(s3, l3, "adam grad")?;
-        let CpuStorage::F32(w) = s1 else {
-            bail!("adam: parameter must be f32")
-        };
-        let w = &mut w[a..b];
-        let mut st = self.state.borrow_mut();
-        let Moments { m, v } = &mut **st;
-        if [g0.len(), g1.len(), m.len(), v.len()] != [w.len(); 4] {
-            bail!(
-                "adam: sizes differ (w {}, g {}, m {})",
-                w.len(),
-                g0.len(),
-                m.len()
-            )
-        }
-        adam_sum_kernel(w, g0, g1, m, v, self.c);
-        Ok(())
+        adam_in_place(s1, l1, g0, Some(g1), &self.state, self.c)
     }
 }
 

@@ -455,6 +455,9 @@ fn policy_weights_round_trip_through_a_flat_slice() {
     assert_eq!(back, w);
     assert_eq!(back.version, 1);
     assert!(crate::PolicyWeights::from_flat(&cfg, &flat[..flat.len() - 1]).is_err());
+    // Shorter than its own header: refused by both readers, not read out of bounds.
+    let e = crate::PolicyWeights::from_flat(&cfg, &flat[..3]).unwrap_err();
+    assert!(e.to_string().contains("too short"), "{e}");
     assert!(crate::PolicyWeights::from_flat(&small(Method::Gains), &flat).is_err());
     // A policy rebuilt from the slice acts exactly like the agent's own.
     let obs = vec![0.1f32; cfg.obs_dim];
@@ -793,6 +796,7 @@ fn load_flat_swaps_weights_in_place_like_a_new_policy() {
     // A blob of other shapes is refused and changes nothing.
     let err = p.load_flat(&a.weights().unwrap().to_flat()[..100]);
     assert!(err.is_err());
+    assert!(p.load_flat(&[0.0; 4]).is_err());
     assert_eq!(p.act(&obs, Mode::Eval).unwrap(), after);
 }
 
