@@ -1071,8 +1071,11 @@ struct FlatHeader {
 }
 
 impl FlatHeader {
+    /// Words before the first network's parameters.
+    const LEN: usize = 5;
+
     fn parse(v: &[f32]) -> Result<Self, Error> {
-        if v.len() < 5 {
+        if v.len() < Self::LEN {
             return Err(Error::Input("policy weights: too short".into()));
         }
         Ok(Self {
@@ -1110,19 +1113,14 @@ impl PolicyWeights {
     /// Inverse of [`PolicyWeights::to_flat`] for an agent built from `cfg`.
     pub fn from_flat(cfg: &AgentConfig, v: &[f32]) -> Result<Self, Error> {
         let bad = |m: &str| Error::Input(format!("policy weights: {m}"));
-        let FlatHeader {
-            version,
-            critics: m,
-            has_grip,
-            has_bc,
-        } = FlatHeader::parse(v)?;
+        let hdr = FlatHeader::parse(v)?;
         let (o, a, h) = (cfg.obs_dim, cfg.act_dim, cfg.hidden);
         let dims = |inp, out| crate::nn::MlpDims {
             inp,
             hidden: h,
             out,
         };
-        let mut at = 5;
+        let mut at = FlatHeader::LEN;
         let mut next = |d: crate::nn::MlpDims| -> Result<MlpWeights, Error> {
             let end = at + d.len();
             let s = v
@@ -1132,15 +1130,15 @@ impl PolicyWeights {
             MlpWeights::from_theta(d, s.to_vec())
         };
         let actor = next(dims(o, 2 * a))?;
-        let critics = (0..m)
+        let critics = (0..hdr.critics)
             .map(|_| next(dims(o + a, cfg.atoms())))
             .collect::<Result<Vec<_>, _>>()?;
-        let grip = if has_grip {
+        let grip = if hdr.has_grip {
             Some(next(dims(o, cfg.gripper_actions))?)
         } else {
             None
         };
-        let bc = if has_bc {
+        let bc = if hdr.has_bc {
             Some(next(dims(o, a))?)
         } else {
             None
@@ -1149,7 +1147,7 @@ impl PolicyWeights {
             return Err(bad("longer than the config's shapes"));
         }
         Ok(Self {
-            version,
+            version: hdr.version,
             actor,
             critics,
             grip,
@@ -1272,35 +1270,30 @@ impl Policy {
     /// one copy. The networks must have this policy's shapes.
     pub fn load_flat(&mut self, v: &[f32]) -> Result<(), Error> {
         let bad = |m: &str| Error::Input(format!("policy weights: {m}"));
-        let FlatHeader {
-            version,
-            critics: m,
-            has_grip,
-            has_bc,
-        } = FlatHeader::parse(v)?;
-        if m != self.w.critics.len()
-            || has_grip != self.w.grip.is_some()
-            || has_bc != self.w.bc.is_some()
+        let hdr = FlatHeader::parse(v)?;
+        if hdr.critics != self.w.critics.len()
+            || hdr.has_grip != self.w.grip.is_some()
+            || hdr.has_bc != self.w.bc.is_some()
         {
             return Err(bad("other networks than this policy's"));
         }
         let w = &mut self.w;
-        let mut parts: Vec<&mut Vec<f32>> = Vec::with_capacity(m + 3);
+        let mut parts: Vec<&mut Vec<f32>> = Vec::with_capacity(hdr.critics + 3);
         parts.push(&mut w.actor.theta);
         parts.extend(w.critics.iter_mut().map(|c| &mut c.theta));
         parts.extend(w.grip.iter_mut().map(|g| &mut g.theta));
         parts.extend(w.bc.iter_mut().map(|b| &mut b.theta));
-        let total: usize = 5 + parts.iter().map(|p| p.len()).sum::<usize>();
+        let total: usize = FlatHeader::LEN + parts.iter().map(|p| p.len()).sum::<usize>();
         if v.len() != total {
             return Err(bad("length does not match this policy's shapes"));
         }
-        let mut at = 5;
+        let mut at = FlatHeader::LEN;
         for p in parts {
             let n = p.len();
             p.copy_from_slice(&v[at..at + n]);
             at += n;
         }
-        w.version = version;
+        w.version = hdr.version;
         Ok(())
     }
 

@@ -18,7 +18,7 @@ use shm_schema::{
 };
 
 use crate::safety::SafetyFacts;
-use crate::{Env, EnvConfig, RewardMode, StepOutcome, TaskId};
+use crate::{Env, EnvConfig, RewardMode, Spread, StepOutcome, TaskId};
 
 pub fn parse_reward(s: &str) -> Result<RewardMode> {
     Ok(match s {
@@ -27,6 +27,11 @@ pub fn parse_reward(s: &str) -> Result<RewardMode> {
         "dense" => RewardMode::Dense,
         other => bail!("unknown reward {other:?} (sparse | sparse-time-penalty | dense)"),
     })
+}
+
+/// `[run] spread`, read where the run config is checked and where the plant is built.
+pub fn parse_spread(s: &str) -> Result<Spread> {
+    s.parse().map_err(|e| anyhow::anyhow!("[run] spread: {e}"))
 }
 
 pub fn facts_to_schema(f: &SafetyFacts) -> Facts {
@@ -212,7 +217,7 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     let task: TaskId = rc.task.parse().map_err(anyhow::Error::msg)?;
     let mut env_cfg = EnvConfig::new(task, rc.seed);
     env_cfg.reward = parse_reward(&rc.reward)?;
-    env_cfg.spread = rc.spread.parse().map_err(anyhow::Error::msg)?;
+    env_cfg.spread = parse_spread(&rc.spread)?;
     env_cfg.disturb = rc.disturb;
     env_cfg.episode_len = (rc.episode_len > 0).then_some(rc.episode_len);
     env_cfg.n_interv = (rc.n_interv > 0).then_some(rc.n_interv);

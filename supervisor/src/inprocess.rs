@@ -250,18 +250,16 @@ pub fn evaluate_checkpoint(
         .with_context(|| format!("reading {}", cfg_path.display()))?;
     let table: toml::Table =
         toml::from_str(&text).with_context(|| format!("parsing {}", cfg_path.display()))?;
-    let task = ["run", "train"]
-        .iter()
-        .find_map(|s| table.get(*s)?.get("task")?.as_str())
-        .context("the run's config names no task")?;
+    // Multi-process runs write [run], in-process ones [train].
+    let run_key = |k: &str| {
+        ["run", "train"]
+            .iter()
+            .find_map(|s| table.get(*s)?.get(k)?.as_str())
+    };
+    let task = run_key("task").context("the run's config names no task")?;
     let task: TaskId = task.parse().map_err(anyhow::Error::msg)?;
     // Runs made before `spread` existed used the wide layout.
-    let spread: Spread = ["run", "train"]
-        .iter()
-        .find_map(|s| table.get(*s)?.get("spread")?.as_str())
-        .unwrap_or("wide")
-        .parse()
-        .map_err(anyhow::Error::msg)?;
+    let spread = simhost::process::parse_spread(run_key("spread").unwrap_or("wide"))?;
     let agent_table = table
         .get("agent")
         .and_then(|a| a.as_table())

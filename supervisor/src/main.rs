@@ -500,10 +500,7 @@ fn resolve_config(a: &TrainArgs) -> Result<(shm_schema::config::RunConfig, PathB
     let task: TaskId = cfg.run.task.parse().map_err(anyhow::Error::msg)?;
     let method = parse_method(&cfg.run.method).map_err(anyhow::Error::msg)?;
     simhost::process::parse_reward(&cfg.run.reward)?;
-    cfg.run
-        .spread
-        .parse::<simhost::Spread>()
-        .map_err(|e| anyhow::anyhow!("[run] spread: {e}"))?;
+    simhost::process::parse_spread(&cfg.run.spread)?;
     teleop::check_config(&cfg)?;
     launch::placement(&cfg, &launch::allowed_cpus()?)?;
     // The agent for this task, then whatever the config file set in [agent].

@@ -208,7 +208,7 @@ pub fn operator_from_config(ctx: &RoleCtx) -> Result<Box<dyn Operator>> {
             Box::new(keyboard::KeyboardOperator::new(
                 simhost::task::build(task)?.1.spec(),
                 t.device_gain,
-                t.action_source == "device",
+                device_source(t)?,
             )?)
         }
         other => bail!(unknown_operator(other)),
