@@ -1037,6 +1037,45 @@ pub fn double_dqn_targets(
         .collect()
 }
 
+crate::simd::multiversion! {
+/// `score[c] = min(score[c], mean of the lower smallest atoms of z[c])` (z: [n][k]), 16
+/// candidates at a time: their atoms transposed into lanes and sorted by an odd-even
+/// transposition network (k rounds of lane-wise min/max), so 16 sorts are the same vector
+/// ops. The sum runs over the sorted atoms in ascending order, as after a sort of each row.
+fn lower_tail_min(z: &[f32], k: usize, lower: usize, lanes: &mut Vec<[f32; 16]>, score: &mut [f32]) {
+    lanes.resize(k, [0.0; 16]);
+    for (b, out) in score.chunks_mut(16).enumerate() {
+        for (j, lane) in lanes.iter_mut().enumerate() {
+            for (r, v) in lane.iter_mut().enumerate() {
+                *v = if r < out.len() { z[(16 * b + r) * k + j] } else { 0.0 };
+            }
+        }
+        for round in 0..k {
+            let mut j = round % 2;
+            while j + 1 < k {
+                let (lo, hi) = lanes.split_at_mut(j + 1);
+                let (a, c) = (&mut lo[j], &mut hi[0]);
+                for (x, y) in a.iter_mut().zip(c.iter_mut()) {
+                    let (p, q) = (*x, *y);
+                    *x = p.min(q);
+                    *y = p.max(q);
+                }
+                j += 2;
+            }
+        }
+        let mut sum = [0.0f32; 16];
+        for lane in &lanes[..lower] {
+            for (s, v) in sum.iter_mut().zip(lane) {
+                *s += v;
+            }
+        }
+        for (o, s) in out.iter_mut().zip(sum) {
+            *o = o.min(s / lower as f32);
+        }
+    }
+}
+}
+
 fn argmax(v: &[f32]) -> usize {
     let mut best = 0;
     for (i, x) in v.iter().enumerate() {
@@ -1209,6 +1248,11 @@ pub struct Policy {
     grip_margin: f32,
     /// The discrete action of the previous decision in this episode.
     last_grip: Option<u32>,
+    /// Each critic's hidden layer in bf16 for scoring (`bf16_scoring`); empty: f32.
+    critics_bf16: Vec<Vec<u32>>,
+    bf16_scoring: bool,
+    /// Atoms transposed for [`lower_tail_min`].
+    lanes: Vec<[f32; 16]>,
 }
 
 impl Policy {
@@ -1255,8 +1299,28 @@ impl Policy {
             held_grip: None,
             grip_margin: cfg.gripper_margin,
             last_grip: None,
+            critics_bf16: vec![Vec::new(); m],
+            lanes: vec![[0.0; 16]; cfg.atoms()],
+            bf16_scoring: cfg.bf16_scoring && selection == Selection::Pessimistic,
             w,
-        })
+        }
+        .with_packed())
+    }
+
+    /// Repacks the critics' bf16 copies after their weights changed.
+    fn with_packed(mut self) -> Self {
+        self.repack();
+        self
+    }
+
+    fn repack(&mut self) {
+        for (c, p) in self.w.critics.iter().zip(&mut self.critics_bf16) {
+            if self.bf16_scoring {
+                c.hidden_bf16(p);
+            } else {
+                p.clear();
+            }
+        }
     }
 
     pub fn version(&self) -> u64 {
@@ -1294,6 +1358,7 @@ impl Policy {
             at += n;
         }
         w.version = hdr.version;
+        self.repack();
         Ok(())
     }
 
@@ -1310,6 +1375,8 @@ impl Policy {
             return Err(Error::Config("policy weights of other shapes".into()));
         }
         self.w = w;
+        self.critics_bf16.resize(self.w.critics.len(), Vec::new());
+        self.repack();
         Ok(())
     }
 
@@ -1421,13 +1488,22 @@ impl Policy {
     fn score_candidates(&mut self, n: usize) {
         let k = self.atoms;
         self.score[..n].fill(f32::INFINITY);
-        for (c, z) in self.w.critics.iter().zip(&mut self.z) {
-            c.forward(&self.x, n, &mut self.scratch, z);
-            for (s, row) in self.score[..n].iter_mut().zip(z.chunks_exact_mut(k)) {
-                row.sort_unstable_by(f32::total_cmp);
-                let v = row[..self.lower].iter().sum::<f32>() / self.lower as f32;
-                *s = s.min(v);
-            }
+        for ((c, z), p) in self
+            .w
+            .critics
+            .iter()
+            .zip(&mut self.z)
+            .zip(&self.critics_bf16)
+        {
+            let packed = (!p.is_empty()).then_some(p.as_slice());
+            c.forward_with(&self.x, n, &mut self.scratch, z, packed);
+            lower_tail_min(
+                &z[..n * k],
+                k,
+                self.lower,
+                &mut self.lanes,
+                &mut self.score[..n],
+            );
         }
     }
 
@@ -1450,6 +1526,12 @@ impl Policy {
     /// Scores the given candidate actions (rows of `actions`) as exploration would:
     /// returns the index it would execute. For tests and diagnostics.
     pub fn pick_among(&mut self, obs: &[f32], actions: &[f32]) -> Result<usize, Error> {
+        let n = self.score_among(obs, actions)?.len();
+        Ok(argmax(&self.score[..n]))
+    }
+
+    /// The lower-tail scores exploration gives the candidate actions (rows of `actions`).
+    pub fn score_among(&mut self, obs: &[f32], actions: &[f32]) -> Result<&[f32], Error> {
         let (o, a) = (self.obs_dim, self.act_dim);
         let n = actions.len() / a;
         if obs.len() != o || n == 0 || n * a != actions.len() {
@@ -1472,6 +1554,30 @@ impl Policy {
         }
         self.nobs = nobs;
         self.score_candidates(n);
-        Ok(argmax(&self.score[..n]))
+        Ok(&self.score[..n])
+    }
+}
+
+#[cfg(test)]
+mod lower_tail_tests {
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn lower_tail_min_matches_sorting_each_row() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for &(n, k, lower) in &[(16, 25, 13), (19, 25, 18), (3, 7, 1), (16, 25, 25)] {
+            let z: Vec<f32> = (0..n * k).map(|_| rng.random_range(-10.0..10.0)).collect();
+            let start: Vec<f32> = (0..n)
+                .map(|i| if i % 3 == 0 { -1.0 } else { f32::INFINITY })
+                .collect();
+            let mut got = start.clone();
+            super::lower_tail_min(&z, k, lower, &mut Vec::new(), &mut got);
+            for (c, row) in z.chunks_exact(k).enumerate() {
+                let mut r = row.to_vec();
+                r.sort_by(f32::total_cmp);
+                let want = start[c].min(r[..lower].iter().sum::<f32>() / lower as f32);
+                assert_eq!(got[c], want, "n {n} k {k} lower {lower} row {c}");
+            }
+        }
     }
 }

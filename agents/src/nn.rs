@@ -173,52 +173,56 @@ impl MlpWeights {
 
     /// `x: [rows, in]` -> `out: [rows, out]`, no allocation once `scratch` has grown.
     pub fn forward(&self, x: &[f32], rows: usize, scratch: &mut Scratch, out: &mut [f32]) {
+        self.forward_with(x, rows, scratch, out, None);
+    }
+
+    /// The hidden 256 x 256 layer as bf16 pairs ([`MlpWeights::forward_with`]); empty where
+    /// the CPU has no AVX-512 BF16.
+    pub fn hidden_bf16(&self, out: &mut Vec<u32>) {
+        out.clear();
+        if crate::smallmm::has_bf16() {
+            let d = self.dims;
+            let r = d.segments()[2].1.clone();
+            crate::smallmm::pack_bf16_pairs(&self.theta[r], d.hidden, d.hidden, out);
+        }
+    }
+
+    /// [`MlpWeights::forward`], with the hidden layer from [`MlpWeights::hidden_bf16`] when
+    /// `hidden` is given (and not empty).
+    pub fn forward_with(
+        &self,
+        x: &[f32],
+        rows: usize,
+        scratch: &mut Scratch,
+        out: &mut [f32],
+        hidden: Option<&[u32]>,
+    ) {
         let d = self.dims;
         let h = d.hidden;
         let [w0, ln0, w1, ln1, w2, b2] = d.segments().map(|(_, r, _)| &self.theta[r]);
         scratch.a.resize(rows * h, 0.0);
         scratch.b.resize(rows * h, 0.0);
-        mm(
-            &mut scratch.a,
-            false,
-            x,
-            (d.inp, 1),
-            w0,
-            (h, 1),
-            rows,
-            d.inp,
-            h,
-            false,
-        );
+        infer_mm(&mut scratch.a, false, x, w0, rows, d.inp, h);
         ops::ln_silu_slices(&scratch.a, ln0, h, &mut scratch.b);
-        mm(
-            &mut scratch.a,
-            false,
-            &scratch.b,
-            (h, 1),
-            w1,
-            (h, 1),
-            rows,
-            h,
-            h,
-            false,
-        );
+        let packed = hidden.filter(|p| p.len() == h.div_ceil(2) * h);
+        if !packed.is_some_and(|p| {
+            crate::smallmm::mm_bf16(&mut scratch.a, &scratch.b, p, rows, h, h, &mut scratch.bf)
+        }) {
+            infer_mm(&mut scratch.a, false, &scratch.b, w1, rows, h, h);
+        }
         ops::ln_silu_slices(&scratch.a, ln1, h, &mut scratch.b);
         for r in out[..rows * d.out].chunks_exact_mut(d.out) {
             r.copy_from_slice(b2);
         }
-        mm(
-            out,
-            true,
-            &scratch.b,
-            (h, 1),
-            w2,
-            (d.out, 1),
-            rows,
-            h,
-            d.out,
-            false,
-        );
+        infer_mm(out, true, &scratch.b, w2, rows, h, d.out);
+    }
+}
+
+/// Row-major `dst (+)= x[rows][k] @ w[k][n]` of inference: the register-blocked kernel where
+/// the CPU has AVX-512, `gemm` elsewhere.
+fn infer_mm(dst: &mut [f32], acc: bool, x: &[f32], w: &[f32], rows: usize, k: usize, n: usize) {
+    if !crate::smallmm::mm(dst, acc, x, k, w, n, rows, k, n) {
+        mm(dst, acc, x, (k, 1), w, (n, 1), rows, k, n, false);
     }
 }
 
@@ -227,6 +231,7 @@ impl MlpWeights {
 pub struct Scratch {
     a: Vec<f32>,
     b: Vec<f32>,
+    bf: Vec<u32>,
 }
 
 /// `dst[m, n] (+)= a[m, k] @ b[k, n]` with `a`, `b` given as (row stride, column stride) so

@@ -836,3 +836,37 @@ fn gripper_margin_keeps_the_previous_discrete_action_until_another_is_clearly_be
     assert_eq!(run(0.0), vec![0, 1, 0, 1, 0, 1, 1]);
     assert_eq!(run(1e9), vec![0, 0, 0, 0, 0, 0, 1]);
 }
+
+/// bf16 scoring (the decision's default where the CPU has AVX-512 BF16) stays within bf16
+/// rounding of the f32 scores, and is really used there (the scores differ in some bits).
+#[test]
+fn bf16_scores_track_the_f32_scores() {
+    let mut cfg = AgentConfig::default();
+    let agent = Agent::new(&cfg).unwrap();
+    let w = agent.weights().unwrap();
+    let mut bf = crate::Policy::new(&cfg, w.clone(), 1).unwrap();
+    cfg.bf16_scoring = false;
+    let mut f32p = crate::Policy::new(&cfg, w, 1).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let (o, a) = (cfg.obs_dim, cfg.act_dim);
+    let mut differs = false;
+    for _ in 0..20 {
+        let obs: Vec<f32> = (0..o).map(|_| rng.random_range(-2.0..2.0)).collect();
+        let acts: Vec<f32> = (0..16 * a).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let want = f32p.score_among(&obs, &acts).unwrap().to_vec();
+        let got = bf.score_among(&obs, &acts).unwrap();
+        let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        for (g, w) in got.iter().zip(&want) {
+            assert!(
+                (g - w).abs() <= 0.02 * scale + 1e-4,
+                "{g} vs {w} (scale {scale})"
+            );
+            differs |= g != w;
+        }
+    }
+    assert_eq!(
+        differs,
+        crate::smallmm::has_bf16(),
+        "bf16 path used iff the CPU has it"
+    );
+}

@@ -1,0 +1,508 @@
+//! Register-blocked `C (+)= A @ B` for the inference shapes (1–32 rows through 256-wide
+//! layers), with row-major A, B and C. The `gemm` crate packs B on every call, which for a
+//! 16 x 256 x 256 product costs about as much as the product itself; here B (the layer's
+//! weights, row-major [in][out]) is read in place, 64 columns at a time, while 4 rows of C
+//! stay in 16 AVX-512 registers (one broadcast of A per row, one FMA per register, per k).
+
+/// `c[m][n] (+)= a[m][k] @ b[k][n]`, all row-major with row strides `lda`, `ldb`, `n`.
+/// Returns false (and does nothing) when the CPU lacks AVX-512F: the caller falls back.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn mm(
+    c: &mut [f32],
+    acc: bool,
+    a: &[f32],
+    lda: usize,
+    b: &[f32],
+    ldb: usize,
+    m: usize,
+    k: usize,
+    n: usize,
+) -> bool {
+    if m == 0 || n == 0 {
+        return true;
+    }
+    assert!(
+        c.len() >= m * n
+            && lda >= k
+            && ldb >= n
+            && a.len() >= (m - 1) * lda + k
+            && (k == 0 || b.len() >= (k - 1) * ldb + n),
+        "smallmm: shapes out of bounds"
+    );
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has AVX-512F; the assert bounds every access of the kernel.
+        unsafe {
+            x86::mm(
+                c.as_mut_ptr(),
+                acc,
+                a.as_ptr(),
+                lda,
+                b.as_ptr(),
+                ldb,
+                m,
+                k,
+                n,
+            )
+        };
+        return true;
+    }
+    let _ = (acc, k);
+    false
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use std::arch::x86_64::*;
+
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn mm(
+        c: *mut f32,
+        acc: bool,
+        a: *const f32,
+        lda: usize,
+        b: *const f32,
+        ldb: usize,
+        m: usize,
+        k: usize,
+        n: usize,
+    ) {
+        // 16 accumulators either way: 4 rows x 64 columns for the wide layers, 8 rows x 32
+        // columns for the narrow heads (atoms, action means), which waste less on masks.
+        if n > 32 {
+            unsafe { tiles::<4, 4>(c, acc, a, lda, b, ldb, m, k, n) }
+        } else {
+            unsafe { tiles::<8, 2>(c, acc, a, lda, b, ldb, m, k, n) }
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn tiles<const ROWS: usize, const VECS: usize>(
+        c: *mut f32,
+        acc: bool,
+        a: *const f32,
+        lda: usize,
+        b: *const f32,
+        ldb: usize,
+        m: usize,
+        k: usize,
+        n: usize,
+    ) {
+        let cols = 16 * VECS;
+        let mut j = 0;
+        while j < n {
+            let w = (n - j).min(cols);
+            let mut mask = [0u16; VECS];
+            for (v, mk) in mask.iter_mut().enumerate() {
+                let left = w.saturating_sub(16 * v).min(16);
+                *mk = ((1u32 << left) - 1) as u16;
+            }
+            let mut i = 0;
+            while i < m {
+                let p = Panel {
+                    c: unsafe { c.add(i * n + j) },
+                    ldc: n,
+                    a: unsafe { a.add(i * lda) },
+                    lda,
+                    b: unsafe { b.add(j) },
+                    ldb,
+                    k,
+                    mask,
+                    acc,
+                };
+                // SAFETY (all arms): the panel's rows i..i+r and columns j..j+w lie inside
+                // the shapes the caller checked.
+                match (m - i).min(ROWS) {
+                    8 => unsafe { p.run::<8>() },
+                    7 => unsafe { p.run::<7>() },
+                    6 => unsafe { p.run::<6>() },
+                    5 => unsafe { p.run::<5>() },
+                    4 => unsafe { p.run::<4>() },
+                    3 => unsafe { p.run::<3>() },
+                    2 => unsafe { p.run::<2>() },
+                    _ => unsafe { p.run::<1>() },
+                }
+                i += ROWS;
+            }
+            j += cols;
+        }
+    }
+
+    struct Panel<const VECS: usize> {
+        c: *mut f32,
+        ldc: usize,
+        a: *const f32,
+        lda: usize,
+        b: *const f32,
+        ldb: usize,
+        k: usize,
+        /// Lanes of each of the panel's column vectors inside the matrix.
+        mask: [u16; VECS],
+        acc: bool,
+    }
+
+    impl<const VECS: usize> Panel<VECS> {
+        #[inline]
+        #[target_feature(enable = "avx512f")]
+        unsafe fn run<const R: usize>(&self) {
+            let mut t = [[_mm512_setzero_ps(); VECS]; R];
+            if self.acc {
+                for (r, row) in t.iter_mut().enumerate() {
+                    for (v, x) in row.iter_mut().enumerate() {
+                        *x = unsafe {
+                            _mm512_maskz_loadu_ps(self.mask[v], self.c.add(r * self.ldc + 16 * v))
+                        };
+                    }
+                }
+            }
+            for p in 0..self.k {
+                let bp = unsafe { self.b.add(p * self.ldb) };
+                let mut bv = [_mm512_setzero_ps(); VECS];
+                for (v, x) in bv.iter_mut().enumerate() {
+                    *x = unsafe { _mm512_maskz_loadu_ps(self.mask[v], bp.add(16 * v)) };
+                }
+                for (r, row) in t.iter_mut().enumerate() {
+                    let av = _mm512_set1_ps(unsafe { *self.a.add(r * self.lda + p) });
+                    for (x, bx) in row.iter_mut().zip(&bv) {
+                        *x = _mm512_fmadd_ps(av, *bx, *x);
+                    }
+                }
+            }
+            for (r, row) in t.iter().enumerate() {
+                for (v, x) in row.iter().enumerate() {
+                    unsafe {
+                        _mm512_mask_storeu_ps(self.c.add(r * self.ldc + 16 * v), self.mask[v], *x)
+                    };
+                }
+            }
+        }
+    }
+}
+
+/// Round-to-nearest-even f32 -> bf16 (finite inputs; weights and activations are checked
+/// finite before they get here).
+#[inline]
+pub(crate) fn bf16(x: f32) -> u16 {
+    let b = x.to_bits();
+    ((b + 0x7FFF + ((b >> 16) & 1)) >> 16) as u16
+}
+
+/// `w[k][n]` (row-major f32) as bf16 pairs along k, `[k/2][n]` u32 words (low half: even k),
+/// the operand layout of AVX-512 BF16 `vdpbf16ps`. An odd k gets a zero partner.
+pub(crate) fn pack_bf16_pairs(w: &[f32], k: usize, n: usize, out: &mut Vec<u32>) {
+    assert!(w.len() >= k * n, "pack_bf16_pairs: shapes out of bounds");
+    out.clear();
+    out.resize(k.div_ceil(2) * n, 0);
+    for kk in 0..k.div_ceil(2) {
+        let o = &mut out[kk * n..(kk + 1) * n];
+        let lo = &w[2 * kk * n..(2 * kk + 1) * n];
+        let hi = (2 * kk + 1 < k).then(|| &w[(2 * kk + 1) * n..(2 * kk + 2) * n]);
+        // A weight swap repacks 2 x 64k values: by vectors where the CPU has them.
+        #[cfg(target_arch = "x86_64")]
+        let done = match hi {
+            Some(hi) if has_bf16() && std::arch::is_x86_feature_detected!("avx512bw") => {
+                // SAFETY: features checked; the three slices have n values each.
+                unsafe { x86bf::interleave(lo, hi, o) }
+            }
+            _ => 0,
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let done = 0;
+        for j in done..n {
+            let h = hi.map_or(0, |h| bf16(h[j]));
+            o[j] = u32::from(bf16(lo[j])) | (u32::from(h) << 16);
+        }
+    }
+}
+
+/// Whether [`mm_bf16`] runs here (AVX-512F + AVX-512 BF16).
+pub(crate) fn has_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bf16")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// `c[m][n] = bf16(a[m][k]) @ w` with `w` from [`pack_bf16_pairs`], f32 accumulation:
+/// twice the multiply-adds per instruction of the f32 kernel. `a_bf` is scratch for the
+/// converted rows. Returns false (doing nothing) where [`has_bf16`] is false.
+pub(crate) fn mm_bf16(
+    c: &mut [f32],
+    a: &[f32],
+    w: &[u32],
+    m: usize,
+    k: usize,
+    n: usize,
+    a_bf: &mut Vec<u32>,
+) -> bool {
+    if !has_bf16() {
+        return false;
+    }
+    let kp = k.div_ceil(2);
+    assert!(
+        c.len() >= m * n && a.len() >= m * k && w.len() >= kp * n,
+        "mm_bf16: shapes out of bounds"
+    );
+    a_bf.clear();
+    a_bf.resize(m * kp, 0);
+    for r in 0..m {
+        let row = &a[r * k..(r + 1) * k];
+        let out = &mut a_bf[r * kp..(r + 1) * kp];
+        // Whole 32-value blocks by `vcvtne2ps2bf16` (same rounding), the rest here.
+        #[cfg(target_arch = "x86_64")]
+        let done = if k.is_multiple_of(2) {
+            // SAFETY: has_bf16() checked the CPU; the call stays inside row and out.
+            unsafe { x86bf::convert(row, out) }
+        } else {
+            0
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let done = 0;
+        for (kk, o) in out.iter_mut().enumerate().skip(done) {
+            let lo = bf16(row[2 * kk]);
+            let hi = if 2 * kk + 1 < k {
+                bf16(row[2 * kk + 1])
+            } else {
+                0
+            };
+            *o = u32::from(lo) | (u32::from(hi) << 16);
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: has_bf16() checked the CPU; the assert bounds every access.
+    unsafe {
+        x86bf::mm(c.as_mut_ptr(), a_bf.as_ptr(), w.as_ptr(), m, kp, n)
+    };
+    true
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86bf {
+    use std::arch::x86_64::*;
+
+    const ROWS: usize = 4;
+    const VECS: usize = 4;
+
+    /// Converts the leading 32-value blocks of `row` into bf16 pairs in `out`; returns how
+    /// many words it wrote.
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    pub(super) unsafe fn convert(row: &[f32], out: &mut [u32]) -> usize {
+        let blocks = (row.len() / 32).min(out.len() / 16);
+        for i in 0..blocks {
+            unsafe {
+                let lo = _mm512_loadu_ps(row.as_ptr().add(32 * i));
+                let hi = _mm512_loadu_ps(row.as_ptr().add(32 * i + 16));
+                let v: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
+                _mm512_storeu_si512(out.as_mut_ptr().add(16 * i) as *mut __m512i, v);
+            }
+        }
+        16 * blocks
+    }
+
+    /// `out[j] = bf16(lo[j]) | bf16(hi[j]) << 16` for the leading multiple of 16; returns
+    /// how many it wrote.
+    #[target_feature(enable = "avx512f,avx512bf16,avx512bw")]
+    pub(super) unsafe fn interleave(lo: &[f32], hi: &[f32], out: &mut [u32]) -> usize {
+        let n = lo.len().min(hi.len()).min(out.len()) / 16 * 16;
+        // vcvtne2ps2bf16 gives [lo 0..16, hi 0..16]; this permutation pairs lane j of each.
+        let idx: [i16; 32] = std::array::from_fn(|i| ((i % 2) * 16 + i / 2) as i16);
+        let idx = unsafe { _mm512_loadu_si512(idx.as_ptr() as *const __m512i) };
+        for j in (0..n).step_by(16) {
+            unsafe {
+                let l = _mm512_loadu_ps(lo.as_ptr().add(j));
+                let h = _mm512_loadu_ps(hi.as_ptr().add(j));
+                let v: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(h, l));
+                let v = _mm512_permutexvar_epi16(idx, v);
+                _mm512_storeu_si512(out.as_mut_ptr().add(j) as *mut __m512i, v);
+            }
+        }
+        n
+    }
+
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    pub(super) unsafe fn mm(
+        c: *mut f32,
+        a: *const u32,
+        w: *const u32,
+        m: usize,
+        kp: usize,
+        n: usize,
+    ) {
+        let cols = 16 * VECS;
+        let mut j = 0;
+        while j < n {
+            let wd = (n - j).min(cols);
+            let mut mask = [0u16; VECS];
+            for (v, mk) in mask.iter_mut().enumerate() {
+                let left = wd.saturating_sub(16 * v).min(16);
+                *mk = ((1u32 << left) - 1) as u16;
+            }
+            let mut i = 0;
+            while i < m {
+                let (cp, ap, wp) = unsafe { (c.add(i * n + j), a.add(i * kp), w.add(j)) };
+                // SAFETY (all arms): rows i.. and columns j..j+wd are inside the checked shapes.
+                match (m - i).min(ROWS) {
+                    4 => unsafe { panel::<4>(cp, n, ap, kp, wp, n, &mask) },
+                    3 => unsafe { panel::<3>(cp, n, ap, kp, wp, n, &mask) },
+                    2 => unsafe { panel::<2>(cp, n, ap, kp, wp, n, &mask) },
+                    _ => unsafe { panel::<1>(cp, n, ap, kp, wp, n, &mask) },
+                }
+                i += ROWS;
+            }
+            j += cols;
+        }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    unsafe fn panel<const R: usize>(
+        c: *mut f32,
+        ldc: usize,
+        a: *const u32,
+        kp: usize,
+        w: *const u32,
+        ldw: usize,
+        mask: &[u16; VECS],
+    ) {
+        let mut t = [[_mm512_setzero_ps(); VECS]; R];
+        for p in 0..kp {
+            let wp = unsafe { w.add(p * ldw) };
+            let mut bv = [_mm512_setzero_si512(); VECS];
+            for (v, x) in bv.iter_mut().enumerate() {
+                *x = unsafe { _mm512_maskz_loadu_epi32(mask[v], wp.add(16 * v) as *const i32) };
+            }
+            for (r, row) in t.iter_mut().enumerate() {
+                let av: __m512bh =
+                    unsafe { std::mem::transmute(_mm512_set1_epi32(*a.add(r * kp + p) as i32)) };
+                for (x, bx) in row.iter_mut().zip(&bv) {
+                    let b: __m512bh = unsafe { std::mem::transmute(*bx) };
+                    *x = _mm512_dpbf16_ps(*x, av, b);
+                }
+            }
+        }
+        for (r, row) in t.iter().enumerate() {
+            for (v, x) in row.iter().enumerate() {
+                unsafe { _mm512_mask_storeu_ps(c.add(r * ldc + 16 * v), mask[v], *x) };
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::{Rng, SeedableRng};
+
+    fn naive(c: &mut [f32], acc: bool, a: &[f32], b: &[f32], m: usize, k: usize, n: usize) {
+        for i in 0..m {
+            for j in 0..n {
+                let mut s = if acc { c[i * n + j] as f64 } else { 0.0 };
+                for p in 0..k {
+                    s += a[i * k + p] as f64 * b[p * n + j] as f64;
+                }
+                c[i * n + j] = s as f32;
+            }
+        }
+    }
+
+    #[test]
+    fn bf16_product_is_within_bf16_rounding_of_the_exact_one() {
+        if !super::has_bf16() {
+            return; // the f32 path runs there
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        for &(m, k, n) in &[
+            (16, 256, 256),
+            (5, 7, 70),
+            (1, 256, 16),
+            (3, 256, 256),
+            (2, 40, 20),
+        ] {
+            let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let b: Vec<f32> = (0..k * n).map(|_| rng.random_range(-0.1..0.1)).collect();
+            let mut want = vec![0.0; m * n];
+            naive(&mut want, false, &a, &b, m, k, n);
+            let (mut packed, mut scratch) = (Vec::new(), Vec::new());
+            super::pack_bf16_pairs(&b, k, n, &mut packed);
+            let mut got = vec![f32::NAN; m * n + 1];
+            got[m * n] = 42.0;
+            assert!(super::mm_bf16(&mut got, &a, &packed, m, k, n, &mut scratch));
+            assert_eq!(got[m * n], 42.0, "wrote past C");
+            // Each product carries two bf16 roundings (< 2^-8 relative): bound the sum by
+            // 2^-7 of the sum of |terms|.
+            for i in 0..m {
+                for j in 0..n {
+                    let mag: f32 = (0..k).map(|p| (a[i * k + p] * b[p * n + j]).abs()).sum();
+                    let (x, y) = (got[i * n + j], want[i * n + j]);
+                    assert!(
+                        (x - y).abs() <= mag / 128.0 + 1e-6,
+                        "{m}x{k}x{n}: {x} vs {y}"
+                    );
+                }
+            }
+        }
+        // The vector packing equals the scalar definition (k even and odd, n with a tail).
+        for &(k, n) in &[(256, 256), (5, 37), (4, 16)] {
+            let w: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let mut packed = Vec::new();
+            super::pack_bf16_pairs(&w, k, n, &mut packed);
+            for kk in 0..k.div_ceil(2) {
+                for j in 0..n {
+                    let hi = if 2 * kk + 1 < k {
+                        super::bf16(w[(2 * kk + 1) * n + j])
+                    } else {
+                        0
+                    };
+                    let want = u32::from(super::bf16(w[2 * kk * n + j])) | (u32::from(hi) << 16);
+                    assert_eq!(packed[kk * n + j], want, "k {k} n {n} at ({kk}, {j})");
+                }
+            }
+        }
+        // Rounding to nearest even, not truncation.
+        assert_eq!(
+            super::bf16(1.0 + 3.0 / 256.0),
+            super::bf16(1.0 + 4.0 / 256.0)
+        );
+        assert_eq!(f32::from_bits(u32::from(super::bf16(-2.5)) << 16), -2.5);
+    }
+
+    #[test]
+    fn matches_the_naive_product_on_every_tail() {
+        if !std::arch::is_x86_feature_detected!("avx512f") {
+            return; // the caller's fallback (gemm) runs there; nothing of ours to check
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        for &(m, k, n) in &[
+            (1, 24, 256),
+            (16, 256, 256),
+            (17, 29, 25),
+            (5, 256, 12),
+            (3, 7, 65),
+            (19, 256, 33),
+            (9, 256, 25),
+        ] {
+            let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let b: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            for acc in [false, true] {
+                let init: Vec<f32> = (0..m * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+                let (mut want, mut got) = (init.clone(), init.clone());
+                // a guard value past the end must survive the masked stores
+                got.push(42.0);
+                naive(&mut want, acc, &a, &b, m, k, n);
+                assert!(super::mm(&mut got, acc, &a, k, &b, n, m, k, n));
+                assert_eq!(got[m * n], 42.0, "wrote past C ({m}x{k}x{n})");
+                for (x, y) in got.iter().zip(&want) {
+                    assert!(
+                        (x - y).abs() <= 1e-4 * (1.0 + y.abs()),
+                        "{m}x{k}x{n}: {x} vs {y}"
+                    );
+                }
+            }
+        }
+    }
+}
