@@ -395,6 +395,7 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
             record_swap(&actor, swaps, offered_ns);
         }
         // Deliver what is queued; keep it when no learner is connected.
+        let sent_before = sent;
         while let Some(t) = outbox.front() {
             let t0 = std::time::Instant::now();
             let n = transitions
@@ -409,7 +410,9 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
             outbox.pop_front();
             sent += 1;
         }
-        if !outbox.is_empty() || sent > 0 {
+        // Wake the learner for what it got, or to drain a full queue; a wake-up crosses
+        // cores, so not on every pass.
+        if sent > sent_before || !outbox.is_empty() {
             let _ = learner.notify();
         }
         let mut acted = false;

@@ -222,18 +222,22 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     env_cfg.episode_len = (rc.episode_len > 0).then_some(rc.episode_len);
     env_cfg.n_interv = (rc.n_interv > 0).then_some(rc.n_interv);
     let mut plant = Plant::new(env_cfg, rc.run_id)?;
+    // ~0.2 ms of physics between offers of the core (README, Runtime: weights).
+    plant.env.sim_mut().yield_every = 5;
 
     let bus = ctx.bus::<S>()?;
     let frames = bus.publisher::<Frame>(Channel::Frame)?;
     let commands = bus.subscriber::<Command>(Channel::Command)?;
     let wake = bus.listener(Role::Simhost)?;
     // Teleop first: on a shared control core the actor then finds the operator's state
-    // ready when its decision is done (one wake-up fewer).
-    let readers = [
-        bus.notifier(Role::Teleop)?,
-        bus.notifier(Role::Actor)?,
-        bus.notifier(Role::Watchdog)?,
-    ];
+    // ready when its decision is done (one wake-up fewer). In lockstep the watchdog has
+    // nothing to do with a frame before the actor's answer (which wakes it and carries the
+    // frame's id); in real time it times the frame's deadline from its arrival.
+    let mut readers = vec![bus.notifier(Role::Teleop)?];
+    if rc.mode == Mode::Realtime {
+        readers.push(bus.notifier(Role::Actor)?);
+        readers.push(bus.notifier(Role::Watchdog)?);
+    }
     let mut hb = HeartbeatSender::new(&bus, Role::Simhost, rc.run_id)?;
     // Round trips (frame published -> its vetted command here): steps plus resets.
     let mut latency = LatencyLog::new(&ctx.cfg, (2 * rc.steps as usize + 4096).min(1 << 24));

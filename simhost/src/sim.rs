@@ -95,6 +95,10 @@ pub struct Sim {
     jacp: Vec<f64>,
     jacr: Vec<f64>,
     mfull: Vec<f64>,
+    /// Offer the core to other runnable tasks every this many substeps (0: never). The
+    /// simhost process sets it: on a control core shared with the actor, a weight swap then
+    /// waits a few substeps, not the rest of a ~2 ms control period.
+    pub yield_every: usize,
 }
 
 impl Sim {
@@ -182,6 +186,7 @@ impl Sim {
             jacp: vec![0.0; 3 * nv],
             jacr: vec![0.0; 3 * nv],
             mfull: vec![0.0; nv * nv],
+            yield_every: 0,
         })
     }
 
@@ -336,7 +341,10 @@ impl Sim {
         *facts = SafetyFacts::default();
         let grip = target.grip.clamp(0.0, 1.0) * GRIPPER_CTRL_MAX;
         self.data.ctrl_mut()[self.grip_act] = grip;
-        for _ in 0..substeps {
+        for i in 0..substeps {
+            if self.yield_every > 0 && i > 0 && i % self.yield_every == 0 {
+                std::thread::yield_now();
+            }
             let (m, d) = (self.m(), self.d());
             // Position and velocity stages: fresh kinematics, inertia and bias for the controller.
             unsafe { ffi::mj_step1(m, d) };

@@ -480,15 +480,20 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     let events = bus.subscriber::<Event>(Channel::Events)?;
     let out = bus.publisher::<Intervention>(Channel::Intervention)?;
     let wake = bus.listener(Role::Teleop)?;
-    let readers = [bus.notifier(Role::Actor)?, bus.notifier(Role::Watchdog)?];
+    let actor = bus.notifier(Role::Actor)?;
+    let watchdog = bus.notifier(Role::Watchdog)?;
+    // Lockstep: the actor's answer to the frame wakes the watchdog, which reads this message
+    // first; only operator requests (e-stop, marks, reset) must reach it at once.
+    let realtime = ctx.cfg.run.mode == shm_schema::config::Mode::Realtime;
     let mut hb = HeartbeatSender::new(&bus, Role::Teleop, ctx.cfg.run.run_id)?;
     // A device is read between frames too (an e-stop must not wait for the next frame).
     let idle = Duration::from_millis(if interactive { 20 } else { 50 });
     let publish = |msg: Intervention| -> Result<()> {
         out.send_copy(msg)
             .map_err(|e| anyhow::anyhow!("publishing intervention: {e:?}"))?;
-        for n in &readers {
-            let _ = n.notify();
+        let _ = actor.notify();
+        if realtime || msg.requests != 0 {
+            let _ = watchdog.notify();
         }
         shm_schema::hand_off();
         Ok(())
