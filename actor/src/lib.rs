@@ -19,7 +19,7 @@
 //! Real time: teleop answers the same frame in parallel, so the actor waits for the
 //! operator's message for this frame up to 40 % of the watchdog's deadline before it
 //! acts without it (otherwise it would nearly always act first and no intervention would
-//! ever reach the plant).
+//! ever reach the plant). Without an operator (`teleop.operator = "none"`) it never waits.
 
 use std::collections::VecDeque;
 use std::time::Duration;
@@ -338,6 +338,10 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     let wake = bus.listener(Role::Actor)?;
     let watchdog = bus.notifier(Role::Watchdog)?;
     let learner = bus.notifier(Role::Learner)?;
+    // Lockstep without an operator: simhost wakes only us; teleop hears of the frame from
+    // us after the answer is out.
+    let teleop = bus.notifier(Role::Teleop)?;
+    let operator = ctx.cfg.teleop.has_operator();
     let mut hb = HeartbeatSender::new(&bus, Role::Actor, rc.run_id)?;
     let lockstep = rc.mode == Mode::Lockstep;
     // The watchdog's deadline (its default: half the 10 Hz control period); see the module
@@ -418,8 +422,9 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
         let mut acted = false;
         if let Some(f) = frame {
             let repeat = answered.is_some_and(|a| a.same_step(&f.id));
-            // Lockstep: the operator's state for this very frame must be in.
-            let iv_ready = iv.is_some_and(|i| i.id.same_step(&f.id));
+            // Lockstep: the operator's state for this very frame must be in (there is none
+            // to wait for without an operator).
+            let iv_ready = !operator || iv.is_some_and(|i| i.id.same_step(&f.id));
             let seen = match frame_seen {
                 Some((id, t)) if id.same_step(&f.id) => t,
                 _ => {
@@ -446,6 +451,9 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
                     .map_err(|e| anyhow::anyhow!("sending an action: {e:?}"))?;
                 let _ = watchdog.notify();
                 shm_schema::hand_off();
+                if lockstep && !operator {
+                    let _ = teleop.notify();
+                }
                 answered = Some(f.id);
                 frame = None;
                 acted = true;

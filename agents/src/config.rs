@@ -165,11 +165,11 @@ pub struct AgentConfig {
     pub tau_th: f32,
     /// Candidate actions N sampled for pessimistic exploration.
     pub candidates: usize,
-    /// Score the N candidates with the critics' 256 x 256 layer in bf16 (f32 accumulation,
+    /// Exploration decisions run the networks' 256 x 256 layers in bf16 (f32 accumulation,
     /// AVX-512 BF16 `vdpbf16ps`) where the CPU has it: half the decision's largest cost, at
-    /// ~0.3 % error in the scores. Only exploration's ranking; the learner and the
-    /// deterministic policy stay f32. false = f32 scoring.
-    pub bf16_scoring: bool,
+    /// ~0.3 % error in the candidates' scores. The learner and the deterministic policy
+    /// (evaluation) stay f32. false = f32 decisions.
+    pub bf16_explore: bool,
     pub learning_rate: f32,
     /// Discount factor gamma.
     pub gamma: f32,
@@ -226,7 +226,7 @@ impl Default for AgentConfig {
             success_reward: 10.0,
             tau_th: 0.5,
             candidates: 16,
-            bf16_scoring: true,
+            bf16_explore: true,
             learning_rate: 3e-4,
             gamma: 0.97,
             polyak_tau: 0.005,

@@ -1248,9 +1248,11 @@ pub struct Policy {
     grip_margin: f32,
     /// The discrete action of the previous decision in this episode.
     last_grip: Option<u32>,
-    /// Each critic's hidden layer in bf16 for scoring (`bf16_scoring`); empty: f32.
+    /// The hidden layers in bf16 for exploration (`bf16_explore`); empty: f32.
     critics_bf16: Vec<Vec<u32>>,
-    bf16_scoring: bool,
+    actor_bf16: Vec<u32>,
+    grip_bf16: Vec<u32>,
+    bf16_explore: bool,
     /// Atoms transposed for [`lower_tail_min`].
     lanes: Vec<[f32; 16]>,
 }
@@ -1301,7 +1303,9 @@ impl Policy {
             last_grip: None,
             critics_bf16: vec![Vec::new(); m],
             lanes: vec![[0.0; 16]; cfg.atoms()],
-            bf16_scoring: cfg.bf16_scoring && selection == Selection::Pessimistic,
+            actor_bf16: Vec::new(),
+            grip_bf16: Vec::new(),
+            bf16_explore: cfg.bf16_explore,
             w,
         }
         .with_packed())
@@ -1314,12 +1318,20 @@ impl Policy {
     }
 
     fn repack(&mut self) {
+        let on = self.bf16_explore;
+        // Critics score candidates only under pessimistic exploration.
+        let critics = on && self.selection == Selection::Pessimistic;
         for (c, p) in self.w.critics.iter().zip(&mut self.critics_bf16) {
-            if self.bf16_scoring {
-                c.hidden_bf16(p);
-            } else {
-                p.clear();
-            }
+            if critics { c.hidden_bf16(p) } else { p.clear() }
+        }
+        if on {
+            self.w.actor.hidden_bf16(&mut self.actor_bf16)
+        } else {
+            self.actor_bf16.clear()
+        }
+        match self.w.grip.as_ref().filter(|_| on) {
+            Some(g) => g.hidden_bf16(&mut self.grip_bf16),
+            None => self.grip_bf16.clear(),
         }
     }
 
@@ -1413,10 +1425,13 @@ impl Policy {
 
     fn act_normalized(&mut self, obs: &[f32], mode: Mode) -> Result<Decision, Error> {
         let (o, a) = (self.obs_dim, self.act_dim);
+        // Exploration may run the hidden layers in bf16; the deterministic policy never does.
+        let explore = mode == Mode::Explore;
+        let packed = (explore && !self.actor_bf16.is_empty()).then_some(self.actor_bf16.as_slice());
         self.w
             .actor
-            .forward(obs, 1, &mut self.scratch, &mut self.head);
-        let mut gripper = self.gripper(obs);
+            .forward_with(obs, 1, &mut self.scratch, &mut self.head, packed, 0);
+        let mut gripper = self.gripper(obs, explore);
         if mode == Mode::Explore
             && let Some(g) = gripper.as_mut()
         {
@@ -1496,7 +1511,8 @@ impl Policy {
             .zip(&self.critics_bf16)
         {
             let packed = (!p.is_empty()).then_some(p.as_slice());
-            c.forward_with(&self.x, n, &mut self.scratch, z, packed);
+            // Every candidate row starts with the same observation.
+            c.forward_with(&self.x, n, &mut self.scratch, z, packed, self.obs_dim);
             lower_tail_min(
                 &z[..n * k],
                 k,
@@ -1507,9 +1523,10 @@ impl Policy {
         }
     }
 
-    fn gripper(&mut self, obs: &[f32]) -> Option<u32> {
+    fn gripper(&mut self, obs: &[f32], explore: bool) -> Option<u32> {
         let g = self.w.grip.as_ref()?;
-        g.forward(obs, 1, &mut self.scratch, &mut self.grip_q);
+        let packed = (explore && !self.grip_bf16.is_empty()).then_some(self.grip_bf16.as_slice());
+        g.forward_with(obs, 1, &mut self.scratch, &mut self.grip_q, packed, 0);
         let best = argmax(&self.grip_q);
         Some(match self.last_grip {
             Some(l) if self.grip_q[best] - self.grip_q[l as usize] < self.grip_margin => l,

@@ -173,7 +173,7 @@ impl MlpWeights {
 
     /// `x: [rows, in]` -> `out: [rows, out]`, no allocation once `scratch` has grown.
     pub fn forward(&self, x: &[f32], rows: usize, scratch: &mut Scratch, out: &mut [f32]) {
-        self.forward_with(x, rows, scratch, out, None);
+        self.forward_with(x, rows, scratch, out, None, 0);
     }
 
     /// The hidden 256 x 256 layer as bf16 pairs ([`MlpWeights::forward_with`]); empty where
@@ -188,7 +188,8 @@ impl MlpWeights {
     }
 
     /// [`MlpWeights::forward`], with the hidden layer from [`MlpWeights::hidden_bf16`] when
-    /// `hidden` is given (and not empty).
+    /// `hidden` is given, and the first `shared` inputs equal in every row (candidates of one
+    /// observation): their part of the first layer is computed once.
     pub fn forward_with(
         &self,
         x: &[f32],
@@ -196,33 +197,72 @@ impl MlpWeights {
         scratch: &mut Scratch,
         out: &mut [f32],
         hidden: Option<&[u32]>,
+        shared: usize,
     ) {
         let d = self.dims;
         let h = d.hidden;
         let [w0, ln0, w1, ln1, w2, b2] = d.segments().map(|(_, r, _)| &self.theta[r]);
         scratch.a.resize(rows * h, 0.0);
         scratch.b.resize(rows * h, 0.0);
-        infer_mm(&mut scratch.a, false, x, w0, rows, d.inp, h);
-        ops::ln_silu_slices(&scratch.a, ln0, h, &mut scratch.b);
+        let k0 = d.inp;
+        if shared > 0 && shared < k0 && rows > 1 {
+            // The shared inputs' part once, then each row's own (same sums, same order).
+            let (first, rest) = scratch.a.split_at_mut(h);
+            infer_mm(first, false, x, k0, &w0[..shared * h], 1, shared, h);
+            for r in rest.chunks_exact_mut(h) {
+                r.copy_from_slice(first);
+            }
+            let own = &x[shared..];
+            infer_mm(
+                &mut scratch.a,
+                true,
+                own,
+                k0,
+                &w0[shared * h..],
+                rows,
+                k0 - shared,
+                h,
+            );
+        } else {
+            infer_mm(&mut scratch.a, false, x, k0, w0, rows, k0, h);
+        }
+        infer_ln_silu(&scratch.a, ln0, h, &mut scratch.b);
         let packed = hidden.filter(|p| p.len() == h.div_ceil(2) * h);
         if !packed.is_some_and(|p| {
             crate::smallmm::mm_bf16(&mut scratch.a, &scratch.b, p, rows, h, h, &mut scratch.bf)
         }) {
-            infer_mm(&mut scratch.a, false, &scratch.b, w1, rows, h, h);
+            infer_mm(&mut scratch.a, false, &scratch.b, h, w1, rows, h, h);
         }
-        ops::ln_silu_slices(&scratch.a, ln1, h, &mut scratch.b);
+        infer_ln_silu(&scratch.a, ln1, h, &mut scratch.b);
         for r in out[..rows * d.out].chunks_exact_mut(d.out) {
             r.copy_from_slice(b2);
         }
-        infer_mm(out, true, &scratch.b, w2, rows, h, d.out);
+        infer_mm(out, true, &scratch.b, h, w2, rows, h, d.out);
     }
 }
 
-/// Row-major `dst (+)= x[rows][k] @ w[k][n]` of inference: the register-blocked kernel where
-/// the CPU has AVX-512, `gemm` elsewhere.
-fn infer_mm(dst: &mut [f32], acc: bool, x: &[f32], w: &[f32], rows: usize, k: usize, n: usize) {
-    if !crate::smallmm::mm(dst, acc, x, k, w, n, rows, k, n) {
-        mm(dst, acc, x, (k, 1), w, (n, 1), rows, k, n, false);
+/// LayerNorm + SiLU of inference: the AVX-512 kernel where it runs, the training one else.
+fn infer_ln_silu(x: &[f32], p: &[f32], h: usize, out: &mut [f32]) {
+    if !crate::smallmm::ln_silu(x, p, h, out) {
+        ops::ln_silu_slices(x, p, h, out);
+    }
+}
+
+/// Row-major `dst (+)= x[rows][k] @ w[k][n]` of inference (x's rows `lda` apart): the
+/// register-blocked kernel where the CPU has AVX-512, `gemm` elsewhere.
+#[allow(clippy::too_many_arguments)]
+fn infer_mm(
+    dst: &mut [f32],
+    acc: bool,
+    x: &[f32],
+    lda: usize,
+    w: &[f32],
+    rows: usize,
+    k: usize,
+    n: usize,
+) {
+    if !crate::smallmm::mm(dst, acc, x, lda, w, n, rows, k, n) {
+        mm(dst, acc, x, (lda, 1), w, (n, 1), rows, k, n, false);
     }
 }
 

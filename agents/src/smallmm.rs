@@ -506,3 +506,128 @@ mod tests {
         }
     }
 }
+
+/// Inference `silu(LayerNorm(x + b; gamma, beta))` row-wise, `p = [b; gamma; beta]`, the same
+/// math as `ops::ln_silu_slices` (two-pass variance, the Cephes `exp` polynomial) written
+/// with AVX-512 intrinsics: `vscalefps` for 2^n and a Newton-refined `vrcp14ps` for the
+/// sigmoid's division, about 3x the auto-vectorised kernel. Returns false (doing nothing)
+/// without AVX-512F or when `h` is not a multiple of 16.
+pub(crate) fn ln_silu(x: &[f32], p: &[f32], h: usize, out: &mut [f32]) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if h > 0 && h.is_multiple_of(16) && std::arch::is_x86_feature_detected!("avx512f") {
+        assert!(p.len() >= 3 * h && out.len() >= x.len() && x.len().is_multiple_of(h));
+        // SAFETY: AVX-512F checked; the assert bounds every row and parameter access.
+        unsafe { x86ln::ln_silu(x, p, h, out) };
+        return true;
+    }
+    let _ = (x, p, h, out);
+    false
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86ln {
+    use std::arch::x86_64::*;
+
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn exp(x: __m512) -> __m512 {
+        // The constants and steps of `simd::exp`.
+        let x = _mm512_min_ps(
+            _mm512_max_ps(x, _mm512_set1_ps(-87.0)),
+            _mm512_set1_ps(88.0),
+        );
+        let t = _mm512_fmadd_ps(
+            x,
+            _mm512_set1_ps(std::f32::consts::LOG2_E),
+            _mm512_set1_ps(0.5),
+        );
+        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(t);
+        let f = _mm512_fmadd_ps(n, _mm512_set1_ps(-0.693_359_4), x);
+        let f = _mm512_fmadd_ps(n, _mm512_set1_ps(2.121_944_4e-4), f);
+        let mut q = _mm512_set1_ps(1.987_569_1e-4);
+        for c in [
+            1.398_199_9e-3,
+            8.333_452e-3,
+            4.166_579_6e-2,
+            1.666_666_5e-1,
+            0.5,
+        ] {
+            q = _mm512_fmadd_ps(q, f, _mm512_set1_ps(c));
+        }
+        let e = _mm512_fmadd_ps(
+            _mm512_mul_ps(q, f),
+            f,
+            _mm512_add_ps(f, _mm512_set1_ps(1.0)),
+        );
+        _mm512_scalef_ps(e, n)
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn ln_silu(x: &[f32], p: &[f32], h: usize, out: &mut [f32]) {
+        let (b, g, beta) = (p.as_ptr(), unsafe { p.as_ptr().add(h) }, unsafe {
+            p.as_ptr().add(2 * h)
+        });
+        let inv_h = 1.0 / h as f32;
+        let one = _mm512_set1_ps(1.0);
+        for (xr, or) in x.chunks_exact(h).zip(out.chunks_exact_mut(h)) {
+            let (xp, op) = (xr.as_ptr(), or.as_mut_ptr());
+            let mut s = _mm512_setzero_ps();
+            for j in (0..h).step_by(16) {
+                unsafe {
+                    let v = _mm512_add_ps(_mm512_loadu_ps(xp.add(j)), _mm512_loadu_ps(b.add(j)));
+                    _mm512_storeu_ps(op.add(j), v);
+                    s = _mm512_add_ps(s, v);
+                }
+            }
+            let mean = _mm512_set1_ps(_mm512_reduce_add_ps(s) * inv_h);
+            let mut q = _mm512_setzero_ps();
+            for j in (0..h).step_by(16) {
+                let d = _mm512_sub_ps(unsafe { _mm512_loadu_ps(op.add(j)) }, mean);
+                q = _mm512_fmadd_ps(d, d, q);
+            }
+            let var = _mm512_reduce_add_ps(q) * inv_h;
+            let rstd = _mm512_set1_ps(1.0 / (var + crate::ops::LN_EPS).sqrt());
+            for j in (0..h).step_by(16) {
+                unsafe {
+                    let d = _mm512_sub_ps(_mm512_loadu_ps(op.add(j)), mean);
+                    let y = _mm512_fmadd_ps(
+                        _mm512_mul_ps(d, rstd),
+                        _mm512_loadu_ps(g.add(j)),
+                        _mm512_loadu_ps(beta.add(j)),
+                    );
+                    // sigmoid(y) = 1 / (1 + e^-y): rcp14 then one Newton step (~1e-8).
+                    let den = _mm512_add_ps(one, exp(_mm512_sub_ps(_mm512_setzero_ps(), y)));
+                    let r = _mm512_rcp14_ps(den);
+                    let r = _mm512_fmadd_ps(r, _mm512_fnmadd_ps(den, r, one), r);
+                    _mm512_storeu_ps(op.add(j), _mm512_mul_ps(y, r));
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod ln_tests {
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn inference_ln_silu_matches_the_training_kernel() {
+        let h = 256;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
+        let x: Vec<f32> = (0..5 * h).map(|_| rng.random_range(-30.0..30.0)).collect();
+        let p: Vec<f32> = (0..3 * h).map(|_| rng.random_range(-2.0..2.0)).collect();
+        let mut want = vec![0.0; x.len()];
+        crate::ops::ln_silu_slices(&x, &p, h, &mut want);
+        let mut got = vec![f32::NAN; x.len()];
+        if !super::ln_silu(&x, &p, h, &mut got) {
+            return; // no AVX-512: the training kernel serves inference too
+        }
+        for (g, w) in got.iter().zip(&want) {
+            assert!((g - w).abs() <= 2e-6 * (1.0 + w.abs()), "{g} vs {w}");
+        }
+        assert!(
+            !super::ln_silu(&x[..17], &p[..51], 17, &mut got),
+            "h = 17 is refused"
+        );
+    }
+}

@@ -837,7 +837,7 @@ fn gripper_margin_keeps_the_previous_discrete_action_until_another_is_clearly_be
     assert_eq!(run(1e9), vec![0, 0, 0, 0, 0, 0, 1]);
 }
 
-/// bf16 scoring (the decision's default where the CPU has AVX-512 BF16) stays within bf16
+/// bf16 exploration (the decision's default where the CPU has AVX-512 BF16) stays within bf16
 /// rounding of the f32 scores, and is really used there (the scores differ in some bits).
 #[test]
 fn bf16_scores_track_the_f32_scores() {
@@ -845,7 +845,7 @@ fn bf16_scores_track_the_f32_scores() {
     let agent = Agent::new(&cfg).unwrap();
     let w = agent.weights().unwrap();
     let mut bf = crate::Policy::new(&cfg, w.clone(), 1).unwrap();
-    cfg.bf16_scoring = false;
+    cfg.bf16_explore = false;
     let mut f32p = crate::Policy::new(&cfg, w, 1).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(11);
     let (o, a) = (cfg.obs_dim, cfg.act_dim);
@@ -869,4 +869,33 @@ fn bf16_scores_track_the_f32_scores() {
         crate::smallmm::has_bf16(),
         "bf16 path used iff the CPU has it"
     );
+}
+
+/// The candidates' shared observation enters the first layer once: the same result as the
+/// full product (bit for bit with the AVX-512 kernel, which keeps the summation order).
+#[test]
+fn a_shared_input_prefix_gives_the_full_forward() {
+    let cfg = AgentConfig::default();
+    let w = Agent::new(&cfg).unwrap().weights().unwrap();
+    let critic = &w.critics[0];
+    let (o, a) = (cfg.obs_dim, cfg.act_dim);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let obs: Vec<f32> = (0..o).map(|_| rng.random_range(-2.0..2.0)).collect();
+    let rows = 7;
+    let mut x = Vec::new();
+    for _ in 0..rows {
+        x.extend_from_slice(&obs);
+        x.extend((0..a).map(|_| rng.random_range(-1.0f32..1.0)));
+    }
+    let k = critic.dims.out;
+    let (mut full, mut shared) = (vec![0.0; rows * k], vec![0.0; rows * k]);
+    let mut s = crate::nn::Scratch::default();
+    critic.forward(&x, rows, &mut s, &mut full);
+    critic.forward_with(&x, rows, &mut s, &mut shared, None, o);
+    for (p, q) in full.iter().zip(&shared) {
+        assert!((p - q).abs() <= 1e-5 * (1.0 + p.abs()), "{p} vs {q}");
+    }
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        assert_eq!(full, shared);
+    }
 }

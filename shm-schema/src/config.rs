@@ -129,6 +129,14 @@ impl Default for LearnerSection {
     }
 }
 
+impl TeleopSection {
+    /// No operator: nobody can intervene or request anything, so in lockstep the control
+    /// path skips teleop (simhost wakes the actor, which answers without its message).
+    pub fn has_operator(&self) -> bool {
+        self.operator != "none"
+    }
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TeleopSection {

@@ -147,6 +147,15 @@ fn main_inner(role: Role, run: fn(&RoleCtx) -> anyhow::Result<()>) -> anyhow::Re
     r
 }
 
+/// Set (to "1") by the supervisor in the environment of the roles it pins to the control
+/// core of split placement: there, yielding the core hands it to another control role.
+pub const CONTROL_CORE_ENV: &str = "GAINS_CONTROL_CORE";
+
+/// Whether this process runs on split placement's control core ([`CONTROL_CORE_ENV`]).
+pub fn on_control_core() -> bool {
+    std::env::var_os(CONTROL_CORE_ENV).is_some_and(|v| v == "1")
+}
+
 /// Latency samples of a benchmark run (`[run] record_latency`): preallocated once, so the
 /// control loop never allocates; samples past the capacity are counted, not stored. Written
 /// at stop as little-endian u64 nanoseconds.

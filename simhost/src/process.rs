@@ -222,8 +222,12 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     env_cfg.episode_len = (rc.episode_len > 0).then_some(rc.episode_len);
     env_cfg.n_interv = (rc.n_interv > 0).then_some(rc.n_interv);
     let mut plant = Plant::new(env_cfg, rc.run_id)?;
-    // ~0.2 ms of physics between offers of the core (README, Runtime: weights).
-    plant.env.sim_mut().yield_every = 5;
+    // On the shared control core (split placement): ~0.2 ms of physics between offers of
+    // the core, so a weight swap does not wait a whole step (README, Runtime: weights).
+    // Elsewhere a yield could hand the core to the learner.
+    if shm_schema::process::on_control_core() {
+        plant.env.sim_mut().yield_every = 5;
+    }
 
     let bus = ctx.bus::<S>()?;
     let frames = bus.publisher::<Frame>(Channel::Frame)?;
@@ -233,11 +237,16 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     // ready when its decision is done (one wake-up fewer). In lockstep the watchdog has
     // nothing to do with a frame before the actor's answer (which wakes it and carries the
     // frame's id); in real time it times the frame's deadline from its arrival.
-    let mut readers = vec![bus.notifier(Role::Teleop)?];
-    if rc.mode == Mode::Realtime {
-        readers.push(bus.notifier(Role::Actor)?);
-        readers.push(bus.notifier(Role::Watchdog)?);
-    }
+    // Without an operator the actor answers alone and wakes teleop itself, off the path.
+    let readers = match (rc.mode, ctx.cfg.teleop.has_operator()) {
+        (Mode::Realtime, _) => vec![
+            bus.notifier(Role::Teleop)?,
+            bus.notifier(Role::Actor)?,
+            bus.notifier(Role::Watchdog)?,
+        ],
+        (Mode::Lockstep, true) => vec![bus.notifier(Role::Teleop)?],
+        (Mode::Lockstep, false) => vec![bus.notifier(Role::Actor)?],
+    };
     let mut hb = HeartbeatSender::new(&bus, Role::Simhost, rc.run_id)?;
     // Round trips (frame published -> its vetted command here): steps plus resets.
     let mut latency = LatencyLog::new(&ctx.cfg, (2 * rc.steps as usize + 4096).min(1 << 24));

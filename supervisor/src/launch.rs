@@ -294,6 +294,9 @@ fn spawn(
             cmd.env("RAYON_NUM_THREADS", cpus.len().to_string());
         }
     }
+    if cpus.is_some() && role != Role::Learner {
+        cmd.env(shm_schema::process::CONTROL_CORE_ENV, "1");
+    }
     let pin = cpus.is_some();
     // A supervisor killed outright takes its children with it (no orphans holding the run).
     // SAFETY: prctl is async-signal-safe and touches only the forked child.

@@ -156,10 +156,12 @@ fn five_processes_train_pick_cube_and_every_transition_arrives() {
     // The learning curve: a policy snapshot every 100 env steps, each evaluated.
     let curve = j["curve"].as_array().unwrap();
     assert!(curve.len() >= 2, "{j}");
+    // One snapshot per crossing of a multiple of 100 (taken when the learner first sees it,
+    // so two of them may lie fewer than 100 steps apart: 202 then 301).
     let mut last = 0;
     for p in curve {
         let step = p[0].as_u64().unwrap();
-        assert!(step >= last + 100, "{j}");
+        assert!(step / 100 > last / 100, "{j}");
         assert_eq!(p[1]["trials"], 1, "{j}");
         last = step;
     }
