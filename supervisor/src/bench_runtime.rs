@@ -33,6 +33,8 @@ pub struct BenchOptions {
     pub steps: u64,
     /// Round trips (or steps) at the start of a run left out (start-up, first episodes).
     pub skip: u64,
+    /// `[teleop] operator` of the bench runs ("none": teleop off the lockstep path).
+    pub operator: String,
     /// `[supervisor] cpu_placement` (None: the bench's default).
     pub placement: Option<CpuPlacement>,
     /// Where the bench runs go (removed afterwards unless `keep`).
@@ -76,7 +78,8 @@ impl Percentiles {
     }
 }
 
-/// A lockstep config for a bench run: no operator, latency recorded, a fresh prefix.
+/// A lockstep config for a bench run: the given operator (default none), latency recorded,
+/// a fresh prefix.
 pub fn bench_config(o: &BenchOptions) -> Result<RunConfig> {
     let mut cfg = RunConfig::default();
     cfg.run.task = o.task.name().into();
@@ -84,7 +87,7 @@ pub fn bench_config(o: &BenchOptions) -> Result<RunConfig> {
     cfg.run.seed = o.seed;
     cfg.run.steps = o.steps;
     cfg.run.record_latency = true;
-    cfg.teleop.operator = "none".into();
+    cfg.teleop.operator = o.operator.clone();
     cfg.supervisor.eval_trials = 0;
     if let Some(p) = o.placement {
         cfg.supervisor.cpu_placement = p;
@@ -245,8 +248,8 @@ fn loop_run(o: &BenchOptions, name: &str, loaded: bool) -> Result<(Percentiles, 
 pub fn bench_loop(o: &BenchOptions) -> Result<serde_json::Value> {
     let placement = placement_json(&latency_config(o)?)?;
     println!(
-        "control-step round trip (frame published -> vetted command in simhost), {} {} steps per run, first {} left out, placement {placement}",
-        o.task, o.steps, o.skip
+        "control-step round trip (frame published -> vetted command in simhost), {} {} steps per run, first {} left out, operator {}, placement {placement}",
+        o.task, o.steps, o.skip, o.operator
     );
     let la0 = load_avg();
     let (idle, idle_rate) = loop_run(o, "loop-idle", false)?;
@@ -275,6 +278,7 @@ pub fn bench_loop(o: &BenchOptions) -> Result<serde_json::Value> {
         "idle_steps_per_s": idle_rate,
         "loaded_steps_per_s": loaded_rate,
         "placement": placement,
+        "operator": o.operator,
         "loadavg": [la0, la1],
     }))
 }

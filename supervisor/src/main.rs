@@ -290,6 +290,10 @@ struct BenchRuntimeArgs {
     skip: u64,
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Who decides when to intervene (`[teleop] operator`): `none` keeps teleop off the
+    /// lockstep control path, any other puts it on (simhost -> teleop -> actor).
+    #[arg(long, default_value = "none")]
+    operator: String,
     /// Process placement: `split` pins simhost, actor, teleop and watchdog to one CPU and
     /// the learner to the others (the real-time layout), `shared` lets the kernel place
     /// them; default split for loop and weights, auto (shared: lockstep) for pipeline.
@@ -311,6 +315,7 @@ fn bench_runtime(
         seed: a.seed,
         steps: a.steps,
         skip: a.skip,
+        operator: a.operator,
         placement: a.placement.map(PlacementArg::get),
         keep: a.out.is_some(),
         out: a.out.unwrap_or_else(|| {
