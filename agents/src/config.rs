@@ -167,7 +167,7 @@ pub struct AgentConfig {
     pub candidates: usize,
     /// Exploration decisions run the networks' 256 x 256 layers in bf16 (f32 accumulation,
     /// AVX-512 BF16 `vdpbf16ps`) where the CPU has it: half the decision's largest cost, at
-    /// ~0.3 % error in the candidates' scores. The learner and the deterministic policy
+    /// ~0.2 % error in the candidates' scores. The learner and the deterministic policy
     /// (evaluation) stay f32. false = f32 decisions.
     pub bf16_explore: bool,
     pub learning_rate: f32,
