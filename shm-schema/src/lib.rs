@@ -105,8 +105,31 @@ pub mod frame {
     pub const HELD: u32 = 1 << 5;
 }
 
+/// A `#[repr(u32)]` enum with explicit discriminants and `try_from_u32`, the inverse of
+/// `as u32`, generated from the same list (the two cannot drift apart).
+macro_rules! u32_enum {
+    ($(#[$m:meta])* $vis:vis enum $name:ident {
+        $($(#[$vm:meta])* $var:ident = $val:literal),+ $(,)?
+    }) => {
+        $(#[$m])*
+        #[repr(u32)]
+        $vis enum $name {
+            $($(#[$vm])* $var = $val),+
+        }
+        impl $name {
+            /// The variant whose `as u32` is `v`.
+            pub fn try_from_u32(v: u32) -> Option<Self> {
+                match v {
+                    $($val => Some(Self::$var),)+
+                    _ => None,
+                }
+            }
+        }
+    };
+}
+
+u32_enum! {
 /// How an episode ended ([`Frame::prev_end`]).
-#[repr(u32)]
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum EpisodeEnd {
     None = 0,
@@ -119,20 +142,17 @@ pub enum EpisodeEnd {
     /// The watchdog terminated it; [`Frame::prev_reason`] holds the [`Reason`].
     Terminated = 3,
 }
+}
 
 impl EpisodeEnd {
+    /// Unknown values read as `None` (a frame of a newer schema still parses).
     pub fn from_u32(v: u32) -> Self {
-        match v {
-            1 => Self::Success,
-            2 => Self::Truncated,
-            3 => Self::Terminated,
-            _ => Self::None,
-        }
+        Self::try_from_u32(v).unwrap_or(Self::None)
     }
 }
 
+u32_enum! {
 /// Who produced an action.
-#[repr(u32)]
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Source {
     None = 0,
@@ -141,20 +161,16 @@ pub enum Source {
     /// The watchdog's hold (zero motion, gripper unchanged).
     Hold = 3,
 }
+}
 
 impl Source {
     pub fn from_u32(v: u32) -> Self {
-        match v {
-            1 => Self::Policy,
-            2 => Self::Intervention,
-            3 => Self::Hold,
-            _ => Self::None,
-        }
+        Self::try_from_u32(v).unwrap_or(Self::None)
     }
 }
 
+u32_enum! {
 /// Why the watchdog vetoed, held, terminated or refused.
-#[repr(u32)]
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Reason {
     None = 0,
@@ -177,28 +193,11 @@ pub enum Reason {
     /// The operator asked for a new episode (`intervention::RESET`, no fault latched).
     OperatorReset = 15,
 }
+}
 
 impl Reason {
     pub fn from_u32(v: u32) -> Self {
-        use Reason::*;
-        match v {
-            1 => WorkspaceExit,
-            2 => JointVelocity,
-            3 => TcpVelocity,
-            4 => SelfCollision,
-            5 => NonFiniteAction,
-            6 => OutOfRangeAction,
-            7 => WrongActionLength,
-            8 => SegmentLimit,
-            9 => MissedDeadline,
-            10 => HeartbeatLost,
-            11 => EStop,
-            12 => Operator,
-            13 => OperatorSuccess,
-            14 => OperatorFailure,
-            15 => OperatorReset,
-            _ => None,
-        }
+        Self::try_from_u32(v).unwrap_or(Self::None)
     }
 
     pub fn name(self) -> &'static str {
@@ -340,8 +339,8 @@ impl ActionMsg {
     }
 }
 
+u32_enum! {
 /// What the watchdog tells simhost to do.
-#[repr(u32)]
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Verdict {
     Apply = 1,
@@ -353,17 +352,11 @@ pub enum Verdict {
     /// Latched fault: hold and stop stepping until an explicit reset.
     EStop = 5,
 }
+}
 
 impl Verdict {
     pub fn from_u32(v: u32) -> Option<Self> {
-        match v {
-            1 => Some(Self::Apply),
-            2 => Some(Self::Hold),
-            3 => Some(Self::Terminate),
-            4 => Some(Self::Reset),
-            5 => Some(Self::EStop),
-            _ => None,
-        }
+        Self::try_from_u32(v)
     }
 }
 
@@ -423,8 +416,8 @@ pub struct WeightsHeader {
     pub len: u64,
 }
 
+u32_enum! {
 /// Kinds of [`Event`].
-#[repr(u32)]
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum EventKind {
     EpisodeStart = 1,
@@ -437,22 +430,11 @@ pub enum EventKind {
     FaultReset = 8,
     HeartbeatLost = 9,
 }
+}
 
 impl EventKind {
     pub fn from_u32(v: u32) -> Option<Self> {
-        use EventKind::*;
-        Some(match v {
-            1 => EpisodeStart,
-            2 => EpisodeEnd,
-            3 => Violation,
-            4 => Veto,
-            5 => SegmentRefused,
-            6 => Hold,
-            7 => EStop,
-            8 => FaultReset,
-            9 => HeartbeatLost,
-            _ => return None,
-        })
+        Self::try_from_u32(v)
     }
 }
 
@@ -1063,6 +1045,29 @@ pub fn nodes_of(prefix: &str) -> Result<Vec<(String, bool)>, SchemaError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn u32_codes_round_trip_and_unknown_codes_are_refused() {
+        for r in [Reason::None, Reason::JointVelocity, Reason::OperatorReset] {
+            assert_eq!(Reason::from_u32(r as u32), r);
+        }
+        assert_eq!(Reason::from_u32(99), Reason::None);
+        assert_eq!(Source::from_u32(Source::Hold as u32), Source::Hold);
+        assert_eq!(
+            EpisodeEnd::from_u32(EpisodeEnd::Terminated as u32),
+            EpisodeEnd::Terminated
+        );
+        assert_eq!(
+            Verdict::from_u32(Verdict::EStop as u32),
+            Some(Verdict::EStop)
+        );
+        assert_eq!(Verdict::from_u32(0), None);
+        assert_eq!(
+            EventKind::from_u32(EventKind::HeartbeatLost as u32),
+            Some(EventKind::HeartbeatLost)
+        );
+        assert_eq!(EventKind::from_u32(10), None);
+    }
 
     #[test]
     fn layout_hash_is_stable_within_a_build_and_names_the_version() {
