@@ -152,10 +152,19 @@ where
             wait_until(|| self.0.finished.load(Ordering::Acquire) >= self.1);
         }
     }
-    let finish = Finish(h, ticket);
+    let mut finish = Finish(h, ticket);
     let ra = catch_unwind(AssertUnwindSafe(|| serial(a)));
+    // Part `a` is done and the helper has not even taken `b` (descheduled on a loaded
+    // machine: waiting for it cost ~10x an update): run `b` here. The helper finds the slot
+    // empty and only marks the ticket finished.
+    let stolen = h.job.lock().ok().and_then(|mut j| j.take());
+    let mut pb = None;
+    if let Some(job) = stolen {
+        pb = catch_unwind(AssertUnwindSafe(|| serial(job))).err();
+        finish.1 = 0; // nothing of ours is left with the helper
+    }
     drop(finish);
-    let pb = h.panic.lock().ok().and_then(|mut p| p.take());
+    let pb = pb.or_else(|| h.panic.lock().ok().and_then(|mut p| p.take()));
     match (ra, pb) {
         (Err(p), _) | (Ok(_), Some(p)) => resume_unwind(p),
         (Ok(ra), None) => (ra, rb.expect("helper ran the job")),
@@ -176,5 +185,38 @@ mod tests {
         // Still usable afterwards, and nested joins run serially instead of deadlocking.
         let (a, (b, c)) = super::join(|| 1, || super::join(|| 2, || 3));
         assert_eq!((a, b, c), (1, 2, 3));
+    }
+
+    /// Whether the helper or the caller ran part `b` (the caller takes it back when the
+    /// helper has not started), every part runs exactly once, also with callers on several
+    /// threads (one joins, the others run both parts themselves).
+    #[test]
+    fn every_part_runs_once_whoever_runs_it() {
+        use std::sync::atomic::{AtomicUsize, Ordering};
+        let (na, nb) = (AtomicUsize::new(0), AtomicUsize::new(0));
+        std::thread::scope(|sc| {
+            for _ in 0..4 {
+                sc.spawn(|| {
+                    for i in 0..500u64 {
+                        let (x, y) = super::join(
+                            || {
+                                na.fetch_add(1, Ordering::Relaxed);
+                                i * 2
+                            },
+                            || {
+                                nb.fetch_add(1, Ordering::Relaxed);
+                                i + 1
+                            },
+                        );
+                        assert_eq!((x, y), (i * 2, i + 1));
+                    }
+                });
+            }
+        });
+        assert_eq!(na.load(Ordering::Relaxed), 2000);
+        assert_eq!(nb.load(Ordering::Relaxed), 2000);
+        // A panic in a part the caller took back still reaches the caller.
+        let r = std::panic::catch_unwind(|| super::join(|| 1, || -> i32 { panic!("b failed") }));
+        assert!(r.is_err());
     }
 }
