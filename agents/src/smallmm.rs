@@ -52,6 +52,16 @@ pub(crate) fn mm(
     false
 }
 
+/// AVX-512 lane masks of a panel `width` columns wide in `V` vectors of 16 (the last ones
+/// partly or not at all inside the matrix).
+#[cfg(target_arch = "x86_64")]
+fn lane_masks<const V: usize>(width: usize) -> [u16; V] {
+    std::array::from_fn(|v| {
+        let left = width.saturating_sub(16 * v).min(16);
+        ((1u32 << left) - 1) as u16
+    })
+}
+
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use std::arch::x86_64::*;
@@ -95,12 +105,7 @@ mod x86 {
         let cols = 16 * VECS;
         let mut j = 0;
         while j < n {
-            let w = (n - j).min(cols);
-            let mut mask = [0u16; VECS];
-            for (v, mk) in mask.iter_mut().enumerate() {
-                let left = w.saturating_sub(16 * v).min(16);
-                *mk = ((1u32 << left) - 1) as u16;
-            }
+            let mask = super::lane_masks::<VECS>((n - j).min(cols));
             let mut i = 0;
             while i < m {
                 let p = Panel {
@@ -338,16 +343,11 @@ mod x86bf {
         let cols = 16 * VECS;
         let mut j = 0;
         while j < n {
-            let wd = (n - j).min(cols);
-            let mut mask = [0u16; VECS];
-            for (v, mk) in mask.iter_mut().enumerate() {
-                let left = wd.saturating_sub(16 * v).min(16);
-                *mk = ((1u32 << left) - 1) as u16;
-            }
+            let mask = super::lane_masks::<VECS>((n - j).min(cols));
             let mut i = 0;
             while i < m {
                 let (cp, ap, wp) = unsafe { (c.add(i * n + j), a.add(i * kp), w.add(j)) };
-                // SAFETY (all arms): rows i.. and columns j..j+wd are inside the checked shapes.
+                // SAFETY (all arms): rows i.. and the masked columns from j are inside the shapes.
                 match (m - i).min(ROWS) {
                     4 => unsafe { panel::<4>(cp, n, ap, kp, wp, n, &mask) },
                     3 => unsafe { panel::<3>(cp, n, ap, kp, wp, n, &mask) },
