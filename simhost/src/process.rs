@@ -222,11 +222,11 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     env_cfg.episode_len = (rc.episode_len > 0).then_some(rc.episode_len);
     env_cfg.n_interv = (rc.n_interv > 0).then_some(rc.n_interv);
     let mut plant = Plant::new(env_cfg, rc.run_id)?;
-    // On the shared control core (split placement): ~0.2 ms of physics between offers of
+    // On the shared control core (split placement): ~0.07 ms of physics between offers of
     // the core, so a weight swap does not wait a whole step (README, Runtime: weights).
     // Elsewhere a yield could hand the core to the learner.
     if shm_schema::process::on_control_core() {
-        plant.env.sim_mut().yield_every = 5;
+        plant.env.sim_mut().yield_every = 2;
     }
 
     let bus = ctx.bus::<S>()?;

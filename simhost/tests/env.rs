@@ -40,6 +40,25 @@ fn same_seed_same_episode_bit_for_bit() {
     assert_ne!(run(11), run(12));
 }
 
+/// simhost offers its core between substeps on split placement (`Sim::yield_every`): the
+/// physics must not notice.
+#[test]
+fn yielding_between_substeps_leaves_the_physics_bit_for_bit() {
+    let run = |yield_every| {
+        let mut e = Env::new(EnvConfig::new(TaskId::PickCube, 4)).unwrap();
+        e.sim_mut().yield_every = yield_every;
+        let mut trace = e.reset().to_vec();
+        let mut a = [0.0f32; 7];
+        for _ in 0..15 {
+            e.expert_action(&mut a);
+            e.step(&a).unwrap();
+            trace.extend_from_slice(e.obs());
+        }
+        trace.iter().map(|x| x.to_bits()).collect::<Vec<u32>>()
+    };
+    assert_eq!(run(0), run(2));
+}
+
 #[test]
 fn episodes_differ_but_replay_from_their_seed() {
     let mut e = env();
