@@ -62,6 +62,43 @@ fn lane_masks<const V: usize>(width: usize) -> [u16; V] {
     })
 }
 
+/// One register tile of a kernel: `R` rows of C from row `i`, `V` vectors of 16 columns from
+/// column `j` (lanes outside the matrix masked off).
+#[cfg(target_arch = "x86_64")]
+trait Tile<const V: usize> {
+    /// SAFETY: rows `i..i + R` and the masked columns from `j` lie inside the kernel's shapes.
+    unsafe fn run<const R: usize>(&self, i: usize, j: usize, mask: &[u16; V]);
+}
+
+/// Covers an m x n C with `ROWS` x 16`V` tiles (the last row and column ones smaller), one
+/// walk for every kernel here.
+///
+/// SAFETY: `t` is valid for any tile inside m x n.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn tiles<T: Tile<V>, const ROWS: usize, const V: usize>(t: &T, m: usize, n: usize) {
+    let mut j = 0;
+    while j < n {
+        let mask = lane_masks::<V>((n - j).min(16 * V));
+        let mut i = 0;
+        while i < m {
+            // SAFETY (all arms): rows i..i + r and the masked columns from j are inside m x n.
+            match (m - i).min(ROWS).min(8) {
+                8 => unsafe { t.run::<8>(i, j, &mask) },
+                7 => unsafe { t.run::<7>(i, j, &mask) },
+                6 => unsafe { t.run::<6>(i, j, &mask) },
+                5 => unsafe { t.run::<5>(i, j, &mask) },
+                4 => unsafe { t.run::<4>(i, j, &mask) },
+                3 => unsafe { t.run::<3>(i, j, &mask) },
+                2 => unsafe { t.run::<2>(i, j, &mask) },
+                _ => unsafe { t.run::<1>(i, j, &mask) },
+            }
+            i += ROWS;
+        }
+        j += 16 * V;
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use std::arch::x86_64::*;
@@ -79,99 +116,66 @@ mod x86 {
         k: usize,
         n: usize,
     ) {
+        let p = Panel {
+            c,
+            a,
+            lda,
+            b,
+            ldb,
+            k,
+            n,
+            acc,
+        };
         // 16 accumulators either way: 4 rows x 64 columns for the wide layers, 8 rows x 32
         // columns for the narrow heads (atoms, action means), which waste less on masks.
+        // SAFETY: the caller checked every tile of m x n.
         if n > 32 {
-            unsafe { tiles::<4, 4>(c, acc, a, lda, b, ldb, m, k, n) }
+            unsafe { super::tiles::<_, 4, 4>(&p, m, n) }
         } else {
-            unsafe { tiles::<8, 2>(c, acc, a, lda, b, ldb, m, k, n) }
+            unsafe { super::tiles::<_, 8, 2>(&p, m, n) }
         }
     }
 
-    #[allow(clippy::too_many_arguments)]
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn tiles<const ROWS: usize, const VECS: usize>(
+    /// `c[m][n] (+)= a[m][k] @ b[k][n]`, row strides `lda`, `ldb`, `n`.
+    struct Panel {
         c: *mut f32,
-        acc: bool,
         a: *const f32,
         lda: usize,
         b: *const f32,
         ldb: usize,
-        m: usize,
         k: usize,
         n: usize,
-    ) {
-        let cols = 16 * VECS;
-        let mut j = 0;
-        while j < n {
-            let mask = super::lane_masks::<VECS>((n - j).min(cols));
-            let mut i = 0;
-            while i < m {
-                let p = Panel {
-                    c: unsafe { c.add(i * n + j) },
-                    ldc: n,
-                    a: unsafe { a.add(i * lda) },
-                    lda,
-                    b: unsafe { b.add(j) },
-                    ldb,
-                    k,
-                    mask,
-                    acc,
-                };
-                // SAFETY (all arms): the panel's rows i..i+r and columns j..j+w lie inside
-                // the shapes the caller checked.
-                match (m - i).min(ROWS) {
-                    8 => unsafe { p.run::<8>() },
-                    7 => unsafe { p.run::<7>() },
-                    6 => unsafe { p.run::<6>() },
-                    5 => unsafe { p.run::<5>() },
-                    4 => unsafe { p.run::<4>() },
-                    3 => unsafe { p.run::<3>() },
-                    2 => unsafe { p.run::<2>() },
-                    _ => unsafe { p.run::<1>() },
-                }
-                i += ROWS;
-            }
-            j += cols;
-        }
-    }
-
-    struct Panel<const VECS: usize> {
-        c: *mut f32,
-        ldc: usize,
-        a: *const f32,
-        lda: usize,
-        b: *const f32,
-        ldb: usize,
-        k: usize,
-        /// Lanes of each of the panel's column vectors inside the matrix.
-        mask: [u16; VECS],
         acc: bool,
     }
 
-    impl<const VECS: usize> Panel<VECS> {
+    impl<const VECS: usize> super::Tile<VECS> for Panel {
         #[inline]
         #[target_feature(enable = "avx512f")]
-        unsafe fn run<const R: usize>(&self) {
+        unsafe fn run<const R: usize>(&self, i: usize, j: usize, mask: &[u16; VECS]) {
+            let (c, a, b) = unsafe {
+                (
+                    self.c.add(i * self.n + j),
+                    self.a.add(i * self.lda),
+                    self.b.add(j),
+                )
+            };
+            let ldc = self.n;
             let mut t = [[_mm512_setzero_ps(); VECS]; R];
             if self.acc {
                 for (r, row) in t.iter_mut().enumerate() {
                     for (v, x) in row.iter_mut().enumerate() {
-                        *x = unsafe {
-                            _mm512_maskz_loadu_ps(self.mask[v], self.c.add(r * self.ldc + 16 * v))
-                        };
+                        *x = unsafe { _mm512_maskz_loadu_ps(mask[v], c.add(r * ldc + 16 * v)) };
                     }
                 }
             }
             for p in 0..self.k {
-                let bp = unsafe { self.b.add(p * self.ldb) };
+                let bp = unsafe { b.add(p * self.ldb) };
                 let mut bv = [_mm512_setzero_ps(); VECS];
                 for (v, x) in bv.iter_mut().enumerate() {
-                    *x = unsafe { _mm512_maskz_loadu_ps(self.mask[v], bp.add(16 * v)) };
+                    *x = unsafe { _mm512_maskz_loadu_ps(mask[v], bp.add(16 * v)) };
                 }
                 for (r, row) in t.iter_mut().enumerate() {
-                    let av = _mm512_set1_ps(unsafe { *self.a.add(r * self.lda + p) });
+                    let av = _mm512_set1_ps(unsafe { *a.add(r * self.lda + p) });
                     for (x, bx) in row.iter_mut().zip(&bv) {
                         *x = _mm512_fmadd_ps(av, *bx, *x);
                     }
@@ -179,9 +183,7 @@ mod x86 {
             }
             for (r, row) in t.iter().enumerate() {
                 for (v, x) in row.iter().enumerate() {
-                    unsafe {
-                        _mm512_mask_storeu_ps(self.c.add(r * self.ldc + 16 * v), self.mask[v], *x)
-                    };
+                    unsafe { _mm512_mask_storeu_ps(c.add(r * ldc + 16 * v), mask[v], *x) };
                 }
             }
         }
@@ -340,56 +342,46 @@ mod x86bf {
         kp: usize,
         n: usize,
     ) {
-        let cols = 16 * VECS;
-        let mut j = 0;
-        while j < n {
-            let mask = super::lane_masks::<VECS>((n - j).min(cols));
-            let mut i = 0;
-            while i < m {
-                let (cp, ap, wp) = unsafe { (c.add(i * n + j), a.add(i * kp), w.add(j)) };
-                // SAFETY (all arms): rows i.. and the masked columns from j are inside the shapes.
-                match (m - i).min(ROWS) {
-                    4 => unsafe { panel::<4>(cp, n, ap, kp, wp, n, &mask) },
-                    3 => unsafe { panel::<3>(cp, n, ap, kp, wp, n, &mask) },
-                    2 => unsafe { panel::<2>(cp, n, ap, kp, wp, n, &mask) },
-                    _ => unsafe { panel::<1>(cp, n, ap, kp, wp, n, &mask) },
-                }
-                i += ROWS;
-            }
-            j += cols;
-        }
+        // SAFETY: the caller checked every tile of m x n.
+        unsafe { super::tiles::<_, ROWS, VECS>(&Panel { c, a, w, kp, n }, m, n) }
     }
 
-    #[inline]
-    #[target_feature(enable = "avx512f,avx512bf16")]
-    unsafe fn panel<const R: usize>(
+    /// `c[m][n] = a @ w` on bf16 pairs: `a` [m][kp] and `w` [kp][n] words.
+    struct Panel {
         c: *mut f32,
-        ldc: usize,
         a: *const u32,
-        kp: usize,
         w: *const u32,
-        ldw: usize,
-        mask: &[u16; VECS],
-    ) {
-        let mut t = [[_mm512_setzero_ps(); VECS]; R];
-        for p in 0..kp {
-            let wp = unsafe { w.add(p * ldw) };
-            let mut bv = [_mm512_setzero_si512(); VECS];
-            for (v, x) in bv.iter_mut().enumerate() {
-                *x = unsafe { _mm512_maskz_loadu_epi32(mask[v], wp.add(16 * v) as *const i32) };
-            }
-            for (r, row) in t.iter_mut().enumerate() {
-                let av: __m512bh =
-                    unsafe { std::mem::transmute(_mm512_set1_epi32(*a.add(r * kp + p) as i32)) };
-                for (x, bx) in row.iter_mut().zip(&bv) {
-                    let b: __m512bh = unsafe { std::mem::transmute(*bx) };
-                    *x = _mm512_dpbf16_ps(*x, av, b);
+        kp: usize,
+        n: usize,
+    }
+
+    impl super::Tile<VECS> for Panel {
+        #[inline]
+        #[target_feature(enable = "avx512f,avx512bf16")]
+        unsafe fn run<const R: usize>(&self, i: usize, j: usize, mask: &[u16; VECS]) {
+            let (kp, ldc) = (self.kp, self.n);
+            let (c, a, w) = unsafe { (self.c.add(i * ldc + j), self.a.add(i * kp), self.w.add(j)) };
+            let mut t = [[_mm512_setzero_ps(); VECS]; R];
+            for p in 0..kp {
+                let wp = unsafe { w.add(p * ldc) };
+                let mut bv = [_mm512_setzero_si512(); VECS];
+                for (v, x) in bv.iter_mut().enumerate() {
+                    *x = unsafe { _mm512_maskz_loadu_epi32(mask[v], wp.add(16 * v) as *const i32) };
+                }
+                for (r, row) in t.iter_mut().enumerate() {
+                    let av: __m512bh = unsafe {
+                        std::mem::transmute(_mm512_set1_epi32(*a.add(r * kp + p) as i32))
+                    };
+                    for (x, bx) in row.iter_mut().zip(&bv) {
+                        let b: __m512bh = unsafe { std::mem::transmute(*bx) };
+                        *x = _mm512_dpbf16_ps(*x, av, b);
+                    }
                 }
             }
-        }
-        for (r, row) in t.iter().enumerate() {
-            for (v, x) in row.iter().enumerate() {
-                unsafe { _mm512_mask_storeu_ps(c.add(r * ldc + 16 * v), mask[v], *x) };
+            for (r, row) in t.iter().enumerate() {
+                for (v, x) in row.iter().enumerate() {
+                    unsafe { _mm512_mask_storeu_ps(c.add(r * ldc + 16 * v), mask[v], *x) };
+                }
             }
         }
     }
