@@ -1278,7 +1278,7 @@ impl Policy {
             Selection::Single => 1,
         };
         let m = w.critics.len();
-        Ok(Self {
+        let mut p = Self {
             obs_dim: o,
             act_dim: a,
             candidates: n,
@@ -1307,16 +1307,12 @@ impl Policy {
             grip_bf16: Vec::new(),
             bf16_explore: cfg.bf16_explore,
             w,
-        }
-        .with_packed())
+        };
+        p.repack();
+        Ok(p)
     }
 
-    /// Repacks the critics' bf16 copies after their weights changed.
-    fn with_packed(mut self) -> Self {
-        self.repack();
-        self
-    }
-
+    /// Rebuilds the bf16 copies of the hidden layers after the weights changed.
     fn repack(&mut self) {
         let on = self.bf16_explore;
         // Critics score candidates only under pessimistic exploration.
@@ -1386,8 +1382,7 @@ impl Policy {
         if !same {
             return Err(Error::Config("policy weights of other shapes".into()));
         }
-        self.w = w;
-        self.critics_bf16.resize(self.w.critics.len(), Vec::new());
+        self.w = w; // same shapes (checked above): the bf16 buffers fit as they are
         self.repack();
         Ok(())
     }
@@ -1432,9 +1427,7 @@ impl Policy {
             .actor
             .forward_with(obs, 1, &mut self.scratch, &mut self.head, packed, 0);
         let mut gripper = self.gripper(obs, explore);
-        if mode == Mode::Explore
-            && let Some(g) = gripper.as_mut()
-        {
+        if explore && let Some(g) = gripper.as_mut() {
             match self.held_grip {
                 Some((h, left)) if left > 0 => {
                     *g = h;
