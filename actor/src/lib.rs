@@ -338,9 +338,9 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     let wake = bus.listener(Role::Actor)?;
     let watchdog = bus.notifier(Role::Watchdog)?;
     let learner = bus.notifier(Role::Learner)?;
-    // Lockstep without an operator: simhost wakes only us; teleop hears of the frame from
-    // us after the answer is out.
+    // Where simhost's frame does not wake teleop (lockstep, no operator), our answer does.
     let teleop = bus.notifier(Role::Teleop)?;
+    let wake_teleop = !ctx.cfg.frame_readers().contains(&Role::Teleop);
     let operator = ctx.cfg.teleop.has_operator();
     let mut hb = HeartbeatSender::new(&bus, Role::Actor, rc.run_id)?;
     let lockstep = rc.mode == Mode::Lockstep;
@@ -451,7 +451,7 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
                     .map_err(|e| anyhow::anyhow!("sending an action: {e:?}"))?;
                 let _ = watchdog.notify();
                 shm_schema::hand_off();
-                if lockstep && !operator {
+                if wake_teleop {
                     let _ = teleop.notify();
                 }
                 answered = Some(f.id);

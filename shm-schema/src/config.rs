@@ -291,6 +291,20 @@ pub enum ConfigError {
 }
 
 impl RunConfig {
+    /// Whom simhost wakes with a new frame, the one definition of the step's wake-up chain
+    /// (README, Runtime). Real time: every reader (the watchdog times the deadline from the
+    /// frame's arrival). Lockstep: only the next role of the chain, teleop, which wakes the
+    /// actor; without an operator the actor, which answers without teleop's message and
+    /// wakes teleop after its answer is out.
+    pub fn frame_readers(&self) -> &'static [crate::Role] {
+        use crate::Role;
+        match (self.run.mode, self.teleop.has_operator()) {
+            (Mode::Realtime, _) => &[Role::Teleop, Role::Actor, Role::Watchdog],
+            (Mode::Lockstep, true) => &[Role::Teleop],
+            (Mode::Lockstep, false) => &[Role::Actor],
+        }
+    }
+
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
             path: path.display().to_string(),

@@ -234,19 +234,13 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     let commands = bus.subscriber::<Command>(Channel::Command)?;
     let wake = bus.listener(Role::Simhost)?;
     // Teleop first: on a shared control core the actor then finds the operator's state
-    // ready when its decision is done (one wake-up fewer). In lockstep the watchdog has
-    // nothing to do with a frame before the actor's answer (which wakes it and carries the
-    // frame's id); in real time it times the frame's deadline from its arrival.
-    // Without an operator the actor answers alone and wakes teleop itself, off the path.
-    let readers = match (rc.mode, ctx.cfg.teleop.has_operator()) {
-        (Mode::Realtime, _) => vec![
-            bus.notifier(Role::Teleop)?,
-            bus.notifier(Role::Actor)?,
-            bus.notifier(Role::Watchdog)?,
-        ],
-        (Mode::Lockstep, true) => vec![bus.notifier(Role::Teleop)?],
-        (Mode::Lockstep, false) => vec![bus.notifier(Role::Actor)?],
-    };
+    // ready when its decision is done (one wake-up fewer).
+    let readers = ctx
+        .cfg
+        .frame_readers()
+        .iter()
+        .map(|&r| bus.notifier(r))
+        .collect::<Result<Vec<_>, _>>()?;
     let mut hb = HeartbeatSender::new(&bus, Role::Simhost, rc.run_id)?;
     // Round trips (frame published -> its vetted command here): steps plus resets.
     let mut latency = LatencyLog::new(&ctx.cfg, (2 * rc.steps as usize + 4096).min(1 << 24));

@@ -482,9 +482,10 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     let wake = bus.listener(Role::Teleop)?;
     let actor = bus.notifier(Role::Actor)?;
     let watchdog = bus.notifier(Role::Watchdog)?;
-    // Lockstep: the actor's answer to the frame wakes the watchdog, which reads this message
-    // first; only operator requests (e-stop, marks, reset) must reach it at once.
-    let realtime = ctx.cfg.run.mode == shm_schema::config::Mode::Realtime;
+    // Where the frame does not wake the watchdog (lockstep), the actor's answer to it does,
+    // and the watchdog reads this message first; only operator requests (e-stop, marks,
+    // reset) must reach it at once.
+    let watchdog_per_frame = ctx.cfg.frame_readers().contains(&Role::Watchdog);
     let mut hb = HeartbeatSender::new(&bus, Role::Teleop, ctx.cfg.run.run_id)?;
     // A device is read between frames too (an e-stop must not wait for the next frame).
     let idle = Duration::from_millis(if interactive { 20 } else { 50 });
@@ -492,7 +493,7 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
         out.send_copy(msg)
             .map_err(|e| anyhow::anyhow!("publishing intervention: {e:?}"))?;
         let _ = actor.notify();
-        if realtime || msg.requests != 0 {
+        if watchdog_per_frame || msg.requests != 0 {
             let _ = watchdog.notify();
         }
         shm_schema::hand_off();
