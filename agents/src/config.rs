@@ -165,6 +165,10 @@ pub struct AgentConfig {
     pub tau_th: f32,
     /// Candidate actions N sampled for pessimistic exploration.
     pub candidates: usize,
+    /// The actor and the temperature step on every `actor_every`-th update; the updates
+    /// between train the critics alone (HIL-SERL's critic-to-actor ratio, `cta_ratio`). 1 =
+    /// every update trains all. Not in the paper's table.
+    pub actor_every: u32,
     /// Exploration decisions run the networks' 256 x 256 layers in bf16 (f32 accumulation,
     /// AVX-512 BF16 `vdpbf16ps`) where the CPU has it: half the decision's largest cost, at
     /// ~0.2 % error in the candidates' scores. The learner and the deterministic policy
@@ -226,6 +230,7 @@ impl Default for AgentConfig {
             success_reward: 10.0,
             tau_th: 0.5,
             candidates: 16,
+            actor_every: 1,
             bf16_explore: true,
             learning_rate: 3e-4,
             gamma: 0.97,
@@ -332,6 +337,9 @@ impl AgentConfig {
         let bad = |m: &str| Err(Error::Config(m.to_string()));
         if self.obs_dim == 0 || self.act_dim == 0 || self.hidden == 0 || self.batch_size == 0 {
             return bad("obs_dim, act_dim, hidden and batch_size must be positive");
+        }
+        if self.actor_every == 0 {
+            return bad("actor_every must be at least 1 (1 = the actor trains on every update)");
         }
         if self.critics == 0 || self.quantiles == 0 || self.candidates == 0 {
             return bad("critics, quantiles and candidates must be positive");

@@ -627,6 +627,7 @@ impl Agent {
             self.counters.updates += 1;
             return Ok(st);
         }
+        let critic_only = self.critic_only();
         // 1. critics
         let y = self.critic_target(&bt)?;
         st.target_mean = y.mean_all()?.to_scalar::<f32>()?;
@@ -641,6 +642,12 @@ impl Agent {
             if let Some(opt) = &mut self.opt_grip {
                 opt.step(&grads, lr)?;
             }
+        }
+        if critic_only {
+            st.alpha = self.alpha();
+            self.polyak()?;
+            self.counters.updates += 1;
+            return Ok(st);
         }
         // 3. actor (AWAC: advantage-weighted; IBRL: SAC actor beside its BC policy)
         let (aloss, log_pi) = match self.cfg.method {
@@ -660,6 +667,14 @@ impl Agent {
         self.polyak()?;
         self.counters.updates += 1;
         Ok(st)
+    }
+
+    /// Whether this update trains the critics alone (`actor_every`): all but every
+    /// `actor_every`-th update, counted from the update counter (so a resumed learner keeps
+    /// the phase).
+    fn critic_only(&self) -> bool {
+        let k = u64::from(self.cfg.actor_every.max(1));
+        k > 1 && !(self.counters.updates + 1).is_multiple_of(k)
     }
 
     /// Whether [`Agent::update`] takes [`Agent::update_split`]: two or more threads, and a
@@ -745,6 +760,10 @@ impl Agent {
         let (ra, rb) = crate::pair::join(|| run(ja), || run(jb));
         ra?;
         rb?;
+        if self.critic_only() {
+            st.alpha = self.alpha();
+            return Ok(st);
+        }
         // 3. actor gradients of each half at the updated critics.
         let this = &*self;
         let (a0, a1) = crate::pair::join(

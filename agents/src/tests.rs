@@ -899,3 +899,56 @@ fn a_shared_input_prefix_gives_the_full_forward() {
         assert_eq!(full, shared);
     }
 }
+
+/// `actor_every = 3`: updates 1 and 2 train the critics alone (actor, its Adam step count
+/// and the temperature untouched), update 3 trains all; serial and split paths alike.
+#[test]
+fn actor_every_trains_the_actor_on_every_kth_update_only() {
+    for serial in [true, false] {
+        let cfg = AgentConfig {
+            actor_every: 3,
+            ..small(Method::Gains)
+        };
+        let mut a = Agent::new(&cfg).unwrap();
+        a.force_serial = serial;
+        let theta = |m: &crate::nn::Mlp| m.snapshot().unwrap().theta;
+        for step in 0..6u64 {
+            let (actor0, critic0, alpha0) =
+                (theta(&a.nets.actor), theta(&a.nets.critics[0]), a.alpha());
+            let t0 = a.opt_actor.t;
+            a.update(&batch(&cfg, 90 + step)).unwrap();
+            let trains_actor = (step + 1) % 3 == 0;
+            assert_ne!(
+                theta(&a.nets.critics[0]),
+                critic0,
+                "serial {serial} step {step}: critic"
+            );
+            assert_eq!(
+                theta(&a.nets.actor) != actor0,
+                trains_actor,
+                "serial {serial} step {step}: actor"
+            );
+            assert_eq!(
+                a.opt_actor.t != t0,
+                trains_actor,
+                "serial {serial} step {step}: Adam t"
+            );
+            assert_eq!(
+                a.alpha() != alpha0,
+                trains_actor,
+                "serial {serial} step {step}: alpha"
+            );
+        }
+        assert_eq!(a.counters().updates, 6);
+    }
+    let bad = AgentConfig {
+        actor_every: 0,
+        ..small(Method::Gains)
+    };
+    assert!(
+        bad.validate()
+            .unwrap_err()
+            .to_string()
+            .contains("actor_every")
+    );
+}
