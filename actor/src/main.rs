@@ -2,8 +2,5 @@
 fn main() {
     // SAFETY: first thing in main, before any thread exists.
     unsafe { agents::prepare_process() };
-    shm_schema::process::main(
-        shm_schema::Role::Actor,
-        actor::run::<iceoryx2::prelude::ipc::Service>,
-    )
+    shm_schema::process::main(shm_schema::Role::Actor, actor::run::<shm_schema::Ipc>)
 }

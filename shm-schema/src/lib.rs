@@ -35,6 +35,8 @@
 
 pub mod config;
 pub mod process;
+pub mod service;
+pub use service::Ipc;
 
 use std::time::Duration;
 
@@ -981,7 +983,7 @@ pub fn hand_off() {
 pub fn clean_stale() -> Result<usize, SchemaError> {
     set_log_level_from_env_or(LogLevel::Error);
     let mut dead = Vec::new();
-    Node::<ipc::Service>::list(Config::global_config(), |state| {
+    Node::<Ipc>::list(Config::global_config(), |state| {
         if let NodeState::Dead(view) = state {
             dead.push(view);
         }
@@ -1002,7 +1004,7 @@ pub fn services_of(prefix: &str) -> Result<Vec<String>, SchemaError> {
     set_log_level_from_env_or(LogLevel::Error);
     let want = format!("gains/{prefix}/");
     let mut out = Vec::new();
-    ipc::Service::list(Config::global_config(), |s| {
+    <Ipc as Service>::list(Config::global_config(), |s| {
         let name = s.static_details.name().to_string();
         if name.starts_with(&want) {
             out.push(name);
@@ -1018,7 +1020,7 @@ pub fn nodes_of(prefix: &str) -> Result<Vec<(String, bool)>, SchemaError> {
     set_log_level_from_env_or(LogLevel::Error);
     let want = format!("gains-{prefix}-");
     let mut out = Vec::new();
-    Node::<ipc::Service>::list(Config::global_config(), |state| {
+    Node::<Ipc>::list(Config::global_config(), |state| {
         match &state {
             NodeState::Alive(v) => {
                 if let Some(d) = v.details()

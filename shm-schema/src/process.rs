@@ -2,7 +2,7 @@
 //! `<run>/logs/<role>.log`, a stop flag set by SIGINT / SIGTERM, and heartbeats.
 //!
 //! Each role is a library function `run::<S>(&RoleCtx)`, so the same loop runs as a process
-//! (`ipc::Service`, through [`main`]) or as a thread beside the others (`local::Service`).
+//! (`shm_schema::Ipc`, through [`main`]) or as a thread beside the others (`local::Service`).
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;

@@ -12,7 +12,6 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
-use iceoryx2::prelude::*;
 use serde::Serialize;
 use shm_schema::config::{CpuPlacement, Mode, RunConfig};
 use shm_schema::{Bus, Channel, Heartbeat, Role};
@@ -75,11 +74,7 @@ impl Beats {
     /// Takes every heartbeat of run `run` waiting in `sub`.
     fn drain(
         &mut self,
-        sub: &iceoryx2::port::subscriber::Subscriber<
-            iceoryx2::prelude::ipc::Service,
-            Heartbeat,
-            (),
-        >,
+        sub: &iceoryx2::port::subscriber::Subscriber<shm_schema::Ipc, Heartbeat, ()>,
         run: u64,
     ) -> Result<()> {
         while let Some(h) = sub.receive()? {
@@ -380,7 +375,7 @@ pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
     for r in START_ORDER {
         role_binary(&s.bin_dir, r)?;
     }
-    let bus = Bus::<ipc::Service>::new(&s.cfg.run.prefix, "supervisor")?;
+    let bus = Bus::<shm_schema::Ipc>::new(&s.cfg.run.prefix, "supervisor")?;
     let beats_sub = bus.subscriber::<Heartbeat>(Channel::Heartbeat)?;
     let sc = s.cfg.supervisor.clone();
     let window = Duration::from_secs(sc.restart_window_s);
@@ -576,7 +571,8 @@ fn cpus_of_pid(pid: u32) -> String {
 
 pub fn status(run_dir: &Path, listen: Duration) -> Result<String> {
     let cfg = RunConfig::load(&run_dir.join("config.toml"))?;
-    let bus = Bus::<ipc::Service>::new(&cfg.run.prefix, &format!("status-{}", std::process::id()))?;
+    let bus =
+        Bus::<shm_schema::Ipc>::new(&cfg.run.prefix, &format!("status-{}", std::process::id()))?;
     let sub = bus.subscriber::<Heartbeat>(Channel::Heartbeat)?;
     let mut first: [Option<Heartbeat>; 5] = [None; 5];
     let mut last: [Option<Heartbeat>; 5] = [None; 5];

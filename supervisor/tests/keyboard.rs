@@ -9,7 +9,6 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use iceoryx2::prelude::*;
 use shm_schema::config::RunConfig;
 use shm_schema::{Bus, Channel, Frame, Source};
 
@@ -133,7 +132,7 @@ impl FrameLog {
         let seen = Arc::new(Mutex::new(Vec::new()));
         let (s, v, prefix) = (stop.clone(), seen.clone(), prefix.to_string());
         let thread = std::thread::spawn(move || {
-            let bus = Bus::<ipc::Service>::new(&prefix, "test-keyboard").unwrap();
+            let bus = Bus::<shm_schema::Ipc>::new(&prefix, "test-keyboard").unwrap();
             let frames = bus.subscriber::<Frame>(Channel::Frame).unwrap();
             let mut last = None;
             while !s.load(Ordering::Relaxed) {

@@ -5,7 +5,6 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use iceoryx2::prelude::*;
 use shm_schema::config::RunConfig;
 use shm_schema::{Bus, Channel, Frame, Heartbeat, Role, frame};
 
@@ -79,8 +78,8 @@ fn wait_config(dir: &Path, child: &mut Child) -> RunConfig {
 
 /// Reads heartbeats until `pred` holds for the latest ones.
 fn wait_beats(
-    bus: &Bus<ipc::Service>,
-    sub: &iceoryx2::port::subscriber::Subscriber<ipc::Service, Heartbeat, ()>,
+    bus: &Bus<shm_schema::Ipc>,
+    sub: &iceoryx2::port::subscriber::Subscriber<shm_schema::Ipc, Heartbeat, ()>,
     beats: &mut [Option<Heartbeat>; 5],
     child: &mut Child,
     what: &str,
@@ -212,7 +211,7 @@ fn every_killed_process_is_restarted_and_the_run_finishes() {
         .spawn()
         .unwrap();
     let rc = wait_config(&dir, &mut child);
-    let bus = Bus::<ipc::Service>::new(&rc.run.prefix, "test-killer").unwrap();
+    let bus = Bus::<shm_schema::Ipc>::new(&rc.run.prefix, "test-killer").unwrap();
     let sub = bus.subscriber::<Heartbeat>(Channel::Heartbeat).unwrap();
     let mut beats = [None; 5];
     // The learner must have a checkpoint to resume from before it is killed.
@@ -277,7 +276,7 @@ fn a_killed_run_is_cleaned_up_by_the_next_one() {
     let mut child = spawn_long_run(&dir, &cfg, &[]);
     let rc = wait_config(&dir, &mut child);
     {
-        let bus = Bus::<ipc::Service>::new(&rc.run.prefix, "test-crash").unwrap();
+        let bus = Bus::<shm_schema::Ipc>::new(&rc.run.prefix, "test-crash").unwrap();
         let sub = bus.subscriber::<Heartbeat>(Channel::Heartbeat).unwrap();
         let mut beats = [None; 5];
         wait_beats(&bus, &sub, &mut beats, &mut child, "all five", |b| {
@@ -334,7 +333,7 @@ fn realtime_watchdog_holds_within_two_periods_of_a_stalled_actor() {
     let cfg = write_config(&dir, "");
     let mut child = spawn_long_run(&dir, &cfg, &["--mode", "realtime", "--operator", "none"]);
     let rc = wait_config(&dir, &mut child);
-    let bus = Bus::<ipc::Service>::new(&rc.run.prefix, "test-stall").unwrap();
+    let bus = Bus::<shm_schema::Ipc>::new(&rc.run.prefix, "test-stall").unwrap();
     let sub = bus.subscriber::<Heartbeat>(Channel::Heartbeat).unwrap();
     let frames = bus.subscriber::<Frame>(Channel::Frame).unwrap();
     let mut beats = [None; 5];
@@ -423,7 +422,7 @@ fn status_shows_every_process_of_a_live_run() {
     let mut child = spawn_long_run(&dir, &cfg, placement);
     let rc = wait_config(&dir, &mut child);
     {
-        let bus = Bus::<ipc::Service>::new(&rc.run.prefix, "test-status").unwrap();
+        let bus = Bus::<shm_schema::Ipc>::new(&rc.run.prefix, "test-status").unwrap();
         let sub = bus.subscriber::<Heartbeat>(Channel::Heartbeat).unwrap();
         let mut beats = [None; 5];
         wait_beats(&bus, &sub, &mut beats, &mut child, "all five", |b| {

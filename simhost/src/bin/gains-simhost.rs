@@ -2,6 +2,6 @@
 fn main() {
     shm_schema::process::main(
         shm_schema::Role::Simhost,
-        simhost::process::run::<iceoryx2::prelude::ipc::Service>,
+        simhost::process::run::<shm_schema::Ipc>,
     )
 }
