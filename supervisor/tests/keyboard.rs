@@ -162,6 +162,11 @@ impl FrameLog {
             .collect()
     }
 
+    /// The newest frame seen: (episode, step).
+    fn latest(&self) -> Option<(u64, u32)> {
+        self.seen.lock().unwrap().last().map(|f| (f.0, f.1))
+    }
+
     /// Stops the reader and closes its node (before the run's leftovers are checked).
     fn stop(&mut self) {
         self.stop.store(true, Ordering::Relaxed);
@@ -261,13 +266,20 @@ fn keyboard_operator_in_tmux_intervenes_releases_and_is_refused_past_n_interv() 
             "no episode with press, applied, release, press, refused: {r:?}"
         );
         let n = r.len();
+        let key_episode = frames.latest().map_or(0, |f| f.0);
         tmux.send("Space");
-        // The key's row, and after a press its outcome, before the next key.
+        // The key's row, and after a press its outcome, before the next key. A key that
+        // meets an episode's end (a violation at the very step a segment began) may toggle
+        // a segment the new episode has already dropped and leave no row: once the next
+        // episode is a few steps in without one, the next key goes.
         wait_for(&tmux, EFFECT, "operator.csv to answer the key", || {
             let r = rows(&dir);
             let new = r.get(n..).unwrap_or_default();
             match new.first().map(|x| x.2.as_str()) {
-                None => None,
+                None => frames
+                    .latest()
+                    .is_some_and(|f| f.0 > key_episode && f.1 >= 3)
+                    .then_some(()),
                 Some("press") => (new.len() >= 2).then_some(()),
                 Some(_) => Some(()),
             }
