@@ -163,11 +163,13 @@ impl FutexWaiter {
             && futex(w, libc::FUTEX_WAIT, SLEEPING, ts.as_ref()) == -1
             && errno() == libc::EINTR
         {
-            w.store(IDLE, Ordering::Release);
+            w.swap(IDLE, Ordering::AcqRel);
             return Err(event::ListenerWaitError::InterruptSignal);
         }
-        // Woken, timed out, or the word changed before the kernel looked (EAGAIN).
-        w.store(IDLE, Ordering::Release);
+        // Woken, timed out, or the word changed before the kernel looked (EAGAIN). A swap,
+        // not a store: it acquires a notify that came meanwhile, so the event bits that
+        // notifier set are seen by the drain that follows.
+        w.swap(IDLE, Ordering::AcqRel);
         Ok(())
     }
 }
@@ -205,7 +207,7 @@ impl event::trigger::WaiterInterface<RelocatableCountingBitSet, FutexMgmt, Futex
     }
 
     fn try_wait(&self) -> Result<(), event::ListenerWaitError> {
-        self.word.get().store(IDLE, Ordering::Release);
+        self.word.get().swap(IDLE, Ordering::AcqRel);
         Ok(())
     }
 
@@ -218,7 +220,7 @@ impl event::trigger::WaiterInterface<RelocatableCountingBitSet, FutexMgmt, Futex
     }
 
     fn empty_buffer(&self) -> Result<(), event::ListenerWaitError> {
-        self.word.get().store(IDLE, Ordering::Release);
+        self.word.get().swap(IDLE, Ordering::AcqRel);
         Ok(())
     }
 }
