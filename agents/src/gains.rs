@@ -234,8 +234,6 @@ struct HalfCritics {
     critic_grads: GradStore,
     gripper_loss: f32,
     grip_grads: Option<GradStore>,
-    a_pi: Tensor,
-    log_pi: Tensor,
 }
 
 /// The learner: networks, optimisers, temperature, counters, and a cached [`Policy`].
@@ -710,8 +708,7 @@ impl Agent {
             })
         };
         let (h0, h1) = (half(0, cut)?, half(cut, b - cut)?);
-        // 1-2. critic and gripper gradients of each half; the actor's sample (its parameters
-        // do not change before the actor step).
+        // 1-2. critic and gripper gradients of each half.
         let this = &*self;
         let (c0, c1) = crate::pair::join(|| this.half_critics(&h0), || this.half_critics(&h1));
         let (c0, c1) = (c0?, c1?);
@@ -766,10 +763,7 @@ impl Agent {
         }
         // 3. actor gradients of each half at the updated critics.
         let this = &*self;
-        let (a0, a1) = crate::pair::join(
-            || this.half_actor(&h0, &c0.a_pi, &c0.log_pi),
-            || this.half_actor(&h1, &c1.a_pi, &c1.log_pi),
-        );
+        let (a0, a1) = crate::pair::join(|| this.half_actor(&h0), || this.half_actor(&h1));
         let (a0, a1) = (a0?, a1?);
         let ac = self.opt_actor.next_coeffs(lr);
         for ((v, m), n) in self
@@ -792,7 +786,7 @@ impl Agent {
     }
 
     /// One half's critic and gripper gradients (losses weighted by the half's share of the
-    /// rows) and the actor's sample at its states.
+    /// rows).
     fn half_critics(&self, h: &Half) -> Result<HalfCritics, Error> {
         let bt = &h.bt;
         let (a2, lp2) = self.sample_with(&bt.s2, &h.eps2)?;
@@ -807,26 +801,21 @@ impl Agent {
             }
             None => (0.0, None),
         };
-        let (a_pi, log_pi) = self.sample_with(&bt.s, &h.eps)?;
         Ok(HalfCritics {
             critic_loss,
             critic_grads,
             gripper_loss,
             grip_grads,
-            a_pi,
-            log_pi,
         })
     }
 
     /// One half's actor gradient (loss weighted by its share), weighted loss, and log pi.
-    fn half_actor(
-        &self,
-        h: &Half,
-        a_pi: &Tensor,
-        lp: &Tensor,
-    ) -> Result<(GradStore, f32, Vec<f32>), Error> {
-        let q = self.q_min(&h.bt.s, a_pi)?;
-        let loss = ((((lp * self.alpha() as f64)? - q)?.mean_all()?) * h.frac)?;
+    fn half_actor(&self, h: &Half) -> Result<(GradStore, f32, Vec<f32>), Error> {
+        // The actor's sample here, not beside the critic gradients: a critic-only update
+        // (`actor_every`) never needs it.
+        let (a_pi, lp) = self.sample_with(&h.bt.s, &h.eps)?;
+        let q = self.q_min(&h.bt.s, &a_pi)?;
+        let loss = ((((&lp * self.alpha() as f64)? - q)?.mean_all()?) * h.frac)?;
         Ok((
             loss.backward()?,
             loss.to_scalar::<f32>()?,
