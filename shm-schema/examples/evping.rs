@@ -1,7 +1,14 @@
 //! Event ping-pong between two processes: `cargo run --release -p shm-schema --example
-//! evping -- socket|semaphore [N]` prints the round trip's p50 / p99 in microseconds.
+//! evping -- socket|futex [N]` prints the round trip's p50 / p99 in microseconds
+//! (`socket`: iceoryx2's `ipc::Service`; `futex`: `shm_schema::Ipc`).
 use iceoryx2::prelude::*;
+use shm_schema::wait;
 use std::time::{Duration, Instant};
+
+/// Blocks until `l` is notified.
+fn wait_for<S: Service>(l: &iceoryx2::port::listener::Listener<S>) {
+    while !wait(l, Duration::from_secs(5)).unwrap() {}
+}
 
 fn run<S: Service>(child: bool, n: usize, tag: &str) {
     let node = NodeBuilder::new().create::<S>().unwrap();
@@ -11,50 +18,27 @@ fn run<S: Service>(child: bool, n: usize, tag: &str) {
             .open_or_create()
             .unwrap()
     };
-    let (a, b) = (ev("a"), ev("b"));
-    let (l, nt) = if child {
-        (
-            a.listener_builder().create().unwrap(),
-            b.notifier_builder().create().unwrap(),
-        )
-    } else {
-        (
-            b.listener_builder().create().unwrap(),
-            a.notifier_builder().create().unwrap(),
-        )
-    };
-    let wait = || {
-        let mut got = false;
-        while !got {
-            l.timed_wait(|_| got = true, Duration::from_millis(100))
-                .unwrap();
-        }
-    };
+    // The child listens on `a` and answers on `b`; the parent the other way round.
+    let (listen, answer) = if child { ("a", "b") } else { ("b", "a") };
+    let l = ev(listen).listener_builder().create().unwrap();
+    let nt = ev(answer).notifier_builder().create().unwrap();
     if child {
         // Ready: the parent starts once both ends exist.
         while nt.notify().unwrap() == 0 {
             std::thread::sleep(Duration::from_millis(10));
         }
-        for _ in 0..n + 1 {
-            let mut got = false;
-            while !got {
-                l.timed_wait(|_| got = true, Duration::from_secs(5))
-                    .unwrap();
-            }
+        for _ in 0..=n {
+            wait_for(&l);
             nt.notify().unwrap();
         }
         return;
     }
-    wait();
+    wait_for(&l);
     let mut v = Vec::with_capacity(n);
-    for i in 0..n + 1 {
+    for i in 0..=n {
         let t = Instant::now();
         nt.notify().unwrap();
-        let mut got = false;
-        while !got {
-            l.timed_wait(|_| got = true, Duration::from_secs(5))
-                .unwrap();
-        }
+        wait_for(&l);
         if i > 0 {
             v.push(t.elapsed().as_secs_f64() * 1e6);
         }
@@ -72,21 +56,17 @@ fn main() {
         .get(4)
         .cloned()
         .unwrap_or_else(|| format!("{kind}{}", std::process::id()));
-    if !child {
-        let me = std::env::current_exe().unwrap();
-        let mut c = std::process::Command::new(me)
+    let peer = (!child).then(|| {
+        std::process::Command::new(std::env::current_exe().unwrap())
             .args([kind.as_str(), &n.to_string(), "child", &tag])
             .spawn()
-            .unwrap();
-        match kind.as_str() {
-            "socket" => run::<ipc::Service>(false, n, &tag),
-            _ => run::<shm_schema::Ipc>(false, n, &tag),
-        }
+            .unwrap()
+    });
+    match kind.as_str() {
+        "socket" => run::<ipc::Service>(child, n, &tag),
+        _ => run::<shm_schema::Ipc>(child, n, &tag),
+    }
+    if let Some(mut c) = peer {
         c.wait().unwrap();
-    } else {
-        match kind.as_str() {
-            "socket" => run::<ipc::Service>(true, n, &tag),
-            _ => run::<shm_schema::Ipc>(true, n, &tag),
-        }
     }
 }

@@ -8,7 +8,6 @@
 //! needs a file descriptor, which a futex has not).
 
 use core::fmt::Debug;
-use core::marker::PhantomData;
 use core::mem::MaybeUninit;
 use core::ptr::NonNull;
 use core::sync::atomic::{AtomicU32, Ordering};
@@ -92,6 +91,13 @@ impl Word {
         // Valid while the storage is mapped (see the type's comment).
         unsafe { self.0.as_ref() }
     }
+
+    /// Back to `IDLE`, returning what was there. A swap, not a store: it acquires a notify
+    /// that landed meanwhile, so the event bits that notifier set are seen by the drain
+    /// that follows.
+    fn take(&self) -> u32 {
+        self.get().swap(IDLE, Ordering::AcqRel)
+    }
 }
 
 /// `futex(2)` on a word shared between processes (no `FUTEX_PRIVATE_FLAG`).
@@ -139,7 +145,6 @@ impl event::trigger::HandlerInterface<RelocatableCountingBitSet, FutexMgmt, Fute
 #[derive(Debug)]
 pub struct FutexWaiter {
     word: Word,
-    _storage: PhantomData<FutexStorage>,
 }
 
 impl Abandonable for FutexWaiter {
@@ -149,10 +154,10 @@ impl Abandonable for FutexWaiter {
 impl FutexWaiter {
     /// Blocks until a notification (or the timeout, or a signal); consumes it.
     fn wait(&self, timeout: Option<Duration>) -> Result<(), event::ListenerWaitError> {
-        let w = self.word.get();
-        if w.swap(IDLE, Ordering::AcqRel) == NOTIFIED {
+        if self.word.take() == NOTIFIED {
             return Ok(());
         }
+        let w = self.word.get();
         let ts = timeout.map(|t| libc::timespec {
             tv_sec: t.as_secs() as libc::time_t,
             tv_nsec: t.subsec_nanos() as libc::c_long,
@@ -163,13 +168,11 @@ impl FutexWaiter {
             && futex(w, libc::FUTEX_WAIT, SLEEPING, ts.as_ref()) == -1
             && errno() == libc::EINTR
         {
-            w.swap(IDLE, Ordering::AcqRel);
+            self.word.take();
             return Err(event::ListenerWaitError::InterruptSignal);
         }
-        // Woken, timed out, or the word changed before the kernel looked (EAGAIN). A swap,
-        // not a store: it acquires a notify that came meanwhile, so the event bits that
-        // notifier set are seen by the drain that follows.
-        w.swap(IDLE, Ordering::AcqRel);
+        // Woken, timed out, or the word changed before the kernel looked (EAGAIN).
+        self.word.take();
         Ok(())
     }
 }
@@ -202,13 +205,11 @@ impl event::trigger::WaiterInterface<RelocatableCountingBitSet, FutexMgmt, Futex
         });
         Ok(Self {
             word: Word(NonNull::from(&m.word)),
-            _storage: PhantomData,
         })
     }
 
     fn try_wait(&self) -> Result<(), event::ListenerWaitError> {
-        self.word.get().swap(IDLE, Ordering::AcqRel);
-        Ok(())
+        self.empty_buffer()
     }
 
     fn timed_wait(&self, timeout: Duration) -> Result<(), event::ListenerWaitError> {
@@ -220,7 +221,7 @@ impl event::trigger::WaiterInterface<RelocatableCountingBitSet, FutexMgmt, Futex
     }
 
     fn empty_buffer(&self) -> Result<(), event::ListenerWaitError> {
-        self.word.get().swap(IDLE, Ordering::AcqRel);
+        self.word.take();
         Ok(())
     }
 }
