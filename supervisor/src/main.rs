@@ -516,16 +516,15 @@ fn resolve_config(a: &TrainArgs) -> Result<(shm_schema::config::RunConfig, PathB
         // inconsistent operator, 5k steps, median of 3 seeds 48 % with 0.1, 61 % with 0.
         agent.gripper_epsilon = 0.0;
     }
-    let mut table: toml::Table = toml::from_str(&agent.to_toml_string()?)?;
-    for (k, v) in std::mem::take(&mut cfg.agent) {
-        table.insert(k, v);
-    }
+    // Key by key, nested tables too: `[agent.ablation] distributional = false` keeps the
+    // table's other keys, so the run's config.toml lists every value the learner uses.
+    let mut agent = agent
+        .with_overrides(&toml::to_string(&std::mem::take(&mut cfg.agent))?)
+        .context("[agent]")?;
     if let Some(e) = a.grip_epsilon {
-        table.insert("gripper_epsilon".into(), toml::Value::Float(f64::from(e)));
+        agent.gripper_epsilon = e;
     }
-    // Sizes follow the task, whatever the file says.
-    agents::AgentConfig::from_toml_str(&table.to_string()).context("[agent]")?;
-    cfg.agent = table;
+    cfg.agent = toml::from_str(&agent.to_toml_string()?)?;
     let nanos = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)?
         .as_nanos() as u64;
@@ -945,4 +944,42 @@ fn bench_sim(a: BenchSimArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_nested_agent_table_in_the_config_file_keeps_its_other_keys() {
+        let dir = std::env::temp_dir().join(format!("gains-nested-agent-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("c.toml");
+        std::fs::write(
+            &file,
+            "[agent]\nbatch_size = 128\n[agent.ablation]\npessimistic_exploration = false\n\
+             [agent.awac]\nbeta = 0.5\n",
+        )
+        .unwrap();
+        let Cli { cmd: Cmd::Train(a) } =
+            Cli::try_parse_from(["gains", "train", "--config", file.to_str().unwrap()]).unwrap()
+        else {
+            panic!("not a train command");
+        };
+        let (cfg, _) = resolve_config(&a).unwrap();
+        let _ = std::fs::remove_dir_all(&dir);
+        let t = &cfg.agent;
+        assert_eq!(t["batch_size"].as_integer(), Some(128));
+        assert_eq!(
+            t["ablation"]["pessimistic_exploration"].as_bool(),
+            Some(false)
+        );
+        // The keys the file did not name are still written out, with their defaults.
+        assert_eq!(t["ablation"]["distributional"].as_bool(), Some(true));
+        assert_eq!(t["ablation"]["intervention_penalty"].as_bool(), Some(true));
+        assert_eq!(t["awac"]["beta"].as_float(), Some(0.5));
+        assert_eq!(t["awac"]["max_weight"].as_float(), Some(100.0));
+        // The task's own settings survive too (Pick-Cube's observation).
+        assert_eq!(t["obs_dim"].as_integer(), Some(29));
+    }
 }
