@@ -173,6 +173,8 @@ pub struct SimOperatorOverrides {
     pub lapse_max_s: Option<f64>,
     pub min_hold: Option<u32>,
     pub max_hold: Option<u32>,
+    /// Progress above the policy's best at which the expert counts as having recovered.
+    pub recover_gain: Option<f32>,
 }
 
 impl Default for TeleopSection {

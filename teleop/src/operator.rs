@@ -211,6 +211,13 @@ impl SimParams {
         set(&mut r.lapse_max_s, o.lapse_max_s);
         set(&mut self.min_hold, o.min_hold);
         set(&mut self.max_hold, o.max_hold);
+        set(&mut self.recover_gain, o.recover_gain);
+        if !(self.recover_gain.is_finite() && self.recover_gain >= 0.0) {
+            bail!(
+                "[teleop.sim] recover_gain = {}: must be a finite number >= 0",
+                self.recover_gain
+            );
+        }
         let r = &self.reaction;
         for (key, v) in [
             ("delay_median_s", r.median_s),
@@ -511,12 +518,14 @@ mod tests {
             delay_median_s: Some(1.5),
             lapse_p: Some(0.0),
             max_hold: Some(30),
+            recover_gain: Some(0.1),
             ..Default::default()
         };
         let p = Preset::Inconsistent.params().with_overrides(&o).unwrap();
         assert_eq!(p.reaction.median_s, 1.5);
         assert_eq!(p.reaction.lapse_p, 0.0);
         assert_eq!(p.max_hold, 30);
+        assert_eq!(p.recover_gain, 0.1);
         // Untouched keys keep the preset's values.
         assert_eq!(p.reaction.judge_s, 2.2);
         for (o, key) in [
@@ -540,6 +549,13 @@ mod tests {
                     ..Default::default()
                 },
                 "lapse_min_s",
+            ),
+            (
+                SimOperatorOverrides {
+                    recover_gain: Some(-0.5),
+                    ..Default::default()
+                },
+                "recover_gain",
             ),
             (
                 SimOperatorOverrides {
