@@ -43,6 +43,10 @@ pub struct Ablation {
     pub distributional: bool,
     /// `false`: Huber threshold kappa = 1 instead of kappa = R (the success reward).
     pub reward_scaled_huber: bool,
+    /// `false`: no -1 on the transition before an intervention (the intervention signal
+    /// unused, as HIL-SERL). Not one of the paper's ablations: a diagnostic of how much a
+    /// late operator's signal costs.
+    pub intervention_penalty: bool,
 }
 
 impl Default for Ablation {
@@ -51,6 +55,7 @@ impl Default for Ablation {
             pessimistic_exploration: true,
             distributional: true,
             reward_scaled_huber: true,
+            intervention_penalty: true,
         }
     }
 }

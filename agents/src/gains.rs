@@ -371,6 +371,10 @@ impl Agent {
     pub(crate) fn reward(&self, r: f32, f: u32) -> f32 {
         match self.cfg.method {
             Method::HilSerl => hil_serl::reward(&self.cfg, r, f),
+            // The same reward without the intervention penalty.
+            Method::Gains if !self.cfg.ablation.intervention_penalty => {
+                hil_serl::reward(&self.cfg, r, f)
+            }
             Method::Rlif => rlif::reward(&self.cfg, r, f),
             _ => paper_reward(&self.cfg, r, f),
         }

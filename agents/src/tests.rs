@@ -952,3 +952,26 @@ fn actor_every_trains_the_actor_on_every_kth_update_only() {
             .contains("actor_every")
     );
 }
+
+#[test]
+fn the_intervention_penalty_ablation_drops_the_penalty_and_nothing_else() {
+    let on = Agent::new(&small(Method::Gains)).unwrap();
+    let off = Agent::new(&AgentConfig {
+        ablation: Ablation {
+            intervention_penalty: false,
+            ..Default::default()
+        },
+        ..small(Method::Gains)
+    })
+    .unwrap();
+    assert_eq!(on.reward(0.0, flags::PRE_INTERVENTION), -1.0);
+    assert_eq!(off.reward(0.0, flags::PRE_INTERVENTION), 0.0);
+    for a in [&on, &off] {
+        assert_eq!(a.reward(0.0, flags::SAFETY_VIOLATION), -1.0);
+        assert_eq!(a.reward(10.0, flags::SUCCESS), 10.0);
+        assert_eq!(
+            a.reward(0.0, flags::SAFETY_VIOLATION | flags::PRE_INTERVENTION),
+            if std::ptr::eq(a, &on) { -2.0 } else { -1.0 }
+        );
+    }
+}
