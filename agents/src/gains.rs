@@ -629,7 +629,6 @@ impl Agent {
             self.counters.updates += 1;
             return Ok(st);
         }
-        let critic_only = self.critic_only();
         // 1. critics
         let y = self.critic_target(&bt)?;
         st.target_mean = y.mean_all()?.to_scalar::<f32>()?;
@@ -645,25 +644,21 @@ impl Agent {
                 opt.step(&grads, lr)?;
             }
         }
-        if critic_only {
-            st.alpha = self.alpha();
-            self.polyak()?;
-            self.counters.updates += 1;
-            return Ok(st);
+        if !self.critic_only() {
+            // 3. actor (AWAC: advantage-weighted; IBRL: SAC actor beside its BC policy)
+            let (aloss, log_pi) = match self.cfg.method {
+                Method::Awac => awac::actor_loss(self, &bt)?,
+                _ => self.sac_actor_loss(&bt)?,
+            };
+            st.actor_loss = aloss.to_scalar::<f32>()?;
+            let grads = aloss.backward()?;
+            self.opt_actor.step(&grads, lr)?;
+            // 4. temperature (AWAC has none)
+            if self.cfg.method != Method::Awac {
+                self.temperature_step(&log_pi);
+            }
+            st.log_pi = log_pi.iter().sum::<f32>() / log_pi.len().max(1) as f32;
         }
-        // 3. actor (AWAC: advantage-weighted; IBRL: SAC actor beside its BC policy)
-        let (aloss, log_pi) = match self.cfg.method {
-            Method::Awac => awac::actor_loss(self, &bt)?,
-            _ => self.sac_actor_loss(&bt)?,
-        };
-        st.actor_loss = aloss.to_scalar::<f32>()?;
-        let grads = aloss.backward()?;
-        self.opt_actor.step(&grads, lr)?;
-        // 4. temperature (AWAC has none)
-        if self.cfg.method != Method::Awac {
-            self.temperature_step(&log_pi);
-        }
-        st.log_pi = log_pi.iter().sum::<f32>() / log_pi.len().max(1) as f32;
         st.alpha = self.alpha();
         // 5. target networks
         self.polyak()?;
@@ -761,30 +756,28 @@ impl Agent {
         let (ra, rb) = crate::pair::join(|| run(ja), || run(jb));
         ra?;
         rb?;
-        if self.critic_only() {
-            st.alpha = self.alpha();
-            return Ok(st);
+        if !self.critic_only() {
+            // 3. actor gradients of each half at the updated critics.
+            let this = &*self;
+            let (a0, a1) = crate::pair::join(|| this.half_actor(&h0), || this.half_actor(&h1));
+            let (a0, a1) = (a0?, a1?);
+            let ac = self.opt_actor.next_coeffs(lr);
+            for ((v, m), n) in self
+                .opt_actor
+                .vars
+                .iter()
+                .zip(&mut self.opt_actor.moments)
+                .zip(&self.opt_actor.names)
+            {
+                adam_var(v, m, n, &[&a0.0, &a1.0], ac)?;
+            }
+            st.actor_loss = a0.1 + a1.1;
+            // 4. temperature on the whole batch's log pi, in row order.
+            let mut log_pi = a0.2;
+            log_pi.extend(a1.2);
+            self.temperature_step(&log_pi);
+            st.log_pi = log_pi.iter().sum::<f32>() / log_pi.len().max(1) as f32;
         }
-        // 3. actor gradients of each half at the updated critics.
-        let this = &*self;
-        let (a0, a1) = crate::pair::join(|| this.half_actor(&h0), || this.half_actor(&h1));
-        let (a0, a1) = (a0?, a1?);
-        let ac = self.opt_actor.next_coeffs(lr);
-        for ((v, m), n) in self
-            .opt_actor
-            .vars
-            .iter()
-            .zip(&mut self.opt_actor.moments)
-            .zip(&self.opt_actor.names)
-        {
-            adam_var(v, m, n, &[&a0.0, &a1.0], ac)?;
-        }
-        st.actor_loss = a0.1 + a1.1;
-        // 4. temperature on the whole batch's log pi, in row order.
-        let mut log_pi = a0.2;
-        log_pi.extend(a1.2);
-        self.temperature_step(&log_pi);
-        st.log_pi = log_pi.iter().sum::<f32>() / log_pi.len().max(1) as f32;
         st.alpha = self.alpha();
         Ok(st)
     }

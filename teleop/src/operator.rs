@@ -212,12 +212,6 @@ impl SimParams {
         set(&mut self.min_hold, o.min_hold);
         set(&mut self.max_hold, o.max_hold);
         set(&mut self.recover_gain, o.recover_gain);
-        if !(self.recover_gain.is_finite() && self.recover_gain >= 0.0) {
-            bail!(
-                "[teleop.sim] recover_gain = {}: must be a finite number >= 0",
-                self.recover_gain
-            );
-        }
         let r = &self.reaction;
         for (key, v) in [
             ("delay_median_s", r.median_s),
@@ -225,6 +219,7 @@ impl SimParams {
             ("delay_judge_s", r.judge_s),
             ("lapse_min_s", r.lapse_min_s),
             ("lapse_max_s", r.lapse_max_s),
+            ("recover_gain", f64::from(self.recover_gain)),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 bail!("[teleop.sim] {key} = {v}: must be a finite number >= 0");
