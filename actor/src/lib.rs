@@ -373,6 +373,9 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     let mut learner_updates = 0u64;
     // Weight versions: the learner's publish -> the swap here (`record_latency`).
     let mut latency = LatencyLog::new(&ctx.cfg, 1 << 16);
+    // The round trip's part in here, per decided frame (see `STAGES`).
+    let mut stages = LatencyLog::new(&ctx.cfg, (STAGES * (rc.steps as usize + 4096)).min(1 << 24));
+    let mut seen_ns = 0u64;
     let mut offered_ns = 0u64;
     // A version published before we subscribed came from the history (late join): no sample.
     let subscribed_ns = shm_schema::now_ns();
@@ -387,6 +390,7 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     while !ctx.stopping() {
         while let Some(f) = frames.receive()? {
             frame = Some(*f);
+            seen_ns = shm_schema::now_ns();
         }
         while let Some(i) = ivs.receive()? {
             iv = Some(*i);
@@ -438,9 +442,11 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
                 && lag > 0
                 && actor.transitions_made() > warmup
                 && utd * (actor.transitions_made() - warmup) > learner_updates + lag;
+            let (t_decide, c_decide) = (shm_schema::now_ns(), shm_schema::thread_cpu_ns());
             if !repeat && !behind {
                 actor.precompute(&f)?;
             }
+            let (t_decided, c_decided) = (shm_schema::now_ns(), shm_schema::thread_cpu_ns());
             if (repeat || iv_ready || waited) && !behind {
                 let swaps = actor.weight_swaps;
                 let m = actor.on_frame(&f, iv.as_ref(), &mut outbox)?;
@@ -449,6 +455,16 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
                 actions
                     .send_copy(m)
                     .map_err(|e| anyhow::anyhow!("sending an action: {e:?}"))?;
+                if let Some(s) = stages.as_mut()
+                    && !repeat
+                    && !f.has(frame::DONE)
+                {
+                    let sent = shm_schema::now_ns();
+                    s.record(seen_ns.saturating_sub(f.publish_ns));
+                    s.record(t_decided - t_decide);
+                    s.record(c_decided - c_decide);
+                    s.record(sent.saturating_sub(f.publish_ns));
+                }
                 let _ = watchdog.notify();
                 shm_schema::hand_off();
                 if wake_teleop {
@@ -475,13 +491,24 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     // The supervisor's summary reads the final counters.
     fill_counters(hb.counters(), &actor, sent, waits);
     hb.send_now(shm_schema::now_ns())?;
-    if let Some(l) = &latency {
-        let path = ctx.run_dir.join("latency_weights.bin");
-        l.write(&path)
-            .with_context(|| format!("writing {}", path.display()))?;
+    for (log, name) in [
+        (&latency, "latency_weights.bin"),
+        (&stages, "latency_actor.bin"),
+    ] {
+        if let Some(l) = log {
+            let path = ctx.run_dir.join(name);
+            l.write(&path)
+                .with_context(|| format!("writing {}", path.display()))?;
+        }
     }
     Ok(())
 }
+
+/// Values per decided frame in `<run>/latency_actor.bin` (`[run] record_latency`): frame
+/// published → seen here, the decision (pessimistic exploration), the decision's CPU time
+/// (less than the decision when the actor was preempted), frame published → action sent;
+/// nanoseconds.
+pub const STAGES: usize = 4;
 
 fn fill_counters(c: &mut [u64; 8], actor: &Actor, sent: u64, waits: u64) {
     c[0] = actor.steps;

@@ -16,6 +16,11 @@ use serde::Serialize;
 use crate::nn::normal_fill;
 use crate::{Agent, AgentConfig, Batch, Error, Mode, ReplayBuffers, Transition};
 
+/// Bytes written between the cold decisions: twice the L3 of the EPYC here (32 MiB), so the
+/// weights come from DRAM, as they often do in the actor (`gains bench loop` shows its
+/// decisions 1.3-2x slower than back to back).
+pub const EVICT_BYTES: usize = 64 << 20;
+
 #[derive(Debug, Clone)]
 pub struct BenchOptions {
     pub iters: usize,
@@ -54,6 +59,10 @@ pub struct BenchReport {
     /// Thread CPU time per decision (excludes time the thread was preempted).
     pub decision_cpu_us_p50: f64,
     pub decision_cpu_us_p99: f64,
+    /// The same decision after [`EVICT_BYTES`] of other writes (a quarter as many): weights
+    /// and scratch no longer in any cache.
+    pub decision_cold_us_p50: f64,
+    pub decision_cold_us_p99: f64,
     /// Learner RSS after filling both buffers with `transitions_per_buffer` and updating.
     pub rss_mib: Option<f64>,
     pub transitions_per_buffer: usize,
@@ -167,6 +176,20 @@ pub fn run_learner_bench(opts: &BenchOptions, run_dir: &Path) -> Result<BenchRep
         std::hint::black_box(d);
     }
     let skip = opts.decision_warmup.min(dec.len() - 1);
+    let mut evict = vec![0u8; EVICT_BYTES];
+    let mut cold = Vec::with_capacity(opts.decisions / 4);
+    for i in 0..opts.decisions / 4 {
+        // Dirty every line: the decision's data leaves this core's caches.
+        for line in evict.chunks_exact_mut(64) {
+            line[0] = line[0].wrapping_add(i as u8 | 1);
+        }
+        std::hint::black_box(&mut evict);
+        let t = Instant::now();
+        let d = policy.act(&obs, Mode::Explore)?;
+        cold.push(t.elapsed().as_secs_f64());
+        std::hint::black_box(d);
+    }
+    let (cold_med, cold_p99) = percentiles(cold[(skip / 4).min(cold.len() - 1)..].to_vec());
     let (dec_med, dec_p99) = percentiles(dec[skip..].to_vec());
     let (dec_cpu_med, dec_cpu_p99) = percentiles(dec_cpu[skip..].to_vec());
 
@@ -215,6 +238,8 @@ pub fn run_learner_bench(opts: &BenchOptions, run_dir: &Path) -> Result<BenchRep
         decision_us_p99: dec_p99 * 1e6,
         decision_cpu_us_p50: dec_cpu_med * 1e6,
         decision_cpu_us_p99: dec_cpu_p99 * 1e6,
+        decision_cold_us_p50: cold_med * 1e6,
+        decision_cold_us_p99: cold_p99 * 1e6,
         rss_mib: rss,
         transitions_per_buffer: opts.rss_transitions,
     })

@@ -47,8 +47,9 @@ pub struct RunSection {
     pub disturb: bool,
     /// Benchmarks: simhost records each control step's round trip (frame published →
     /// vetted command received) into `<run>/latency_loop.bin`, the actor each weight
-    /// version's publish → swap latency into `<run>/latency_weights.bin` (little-endian u64
-    /// nanoseconds, preallocated, written at stop).
+    /// version's publish → swap latency into `<run>/latency_weights.bin` and its part of
+    /// each round trip into `<run>/latency_actor.bin` (`actor::STAGES` values per decided
+    /// frame) (little-endian u64 nanoseconds, preallocated, written at stop).
     pub record_latency: bool,
     /// Episode length override (steps; 0 = the task's). Long episodes are for people
     /// practising with a device and for tests of the devices.

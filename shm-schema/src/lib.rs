@@ -734,6 +734,18 @@ pub fn now_ns() -> u64 {
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
+/// This thread's CPU time in nanoseconds (CLOCK_THREAD_CPUTIME_ID): beside [`now_ns`] it
+/// tells time spent computing from time spent preempted.
+pub fn thread_cpu_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes one timespec; the thread CPU clock exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
 /// One process's (or thread's) view of a run's channels: a node, and ports made with each
 /// channel's QoS under the run prefix `gains/<prefix>/`.
 pub struct Bus<S: Service> {

@@ -223,7 +223,25 @@ fn load_avg() -> f64 {
         .unwrap_or(f64::NAN)
 }
 
-fn loop_run(o: &BenchOptions, name: &str, loaded: bool) -> Result<(Percentiles, f64)> {
+/// The actor's part of the round trips (`actor::STAGES` per decided frame), past `skip`.
+fn actor_stages(path: &Path, skip: usize) -> Result<serde_json::Value> {
+    let ns = LatencyLog::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let rows: Vec<&[u64]> = ns.chunks_exact(actor::STAGES).collect();
+    let rows = &rows[skip.min(rows.len().saturating_sub(1))..];
+    let col = |i: usize| Percentiles::of(&rows.iter().map(|r| r[i]).collect::<Vec<_>>());
+    Ok(serde_json::json!({
+        "frame_to_actor": col(0)?,
+        "decision": col(1)?,
+        "decision_cpu": col(2)?,
+        "frame_to_action_sent": col(3)?,
+    }))
+}
+
+fn loop_run(
+    o: &BenchOptions,
+    name: &str,
+    loaded: bool,
+) -> Result<(Percentiles, f64, serde_json::Value)> {
     let mut cfg = latency_config(o)?;
     if loaded {
         busy_learner(&mut cfg);
@@ -241,7 +259,23 @@ fn loop_run(o: &BenchOptions, name: &str, loaded: bool) -> Result<(Percentiles, 
     let path = dir.join("latency_loop.bin");
     let ns = LatencyLog::read(&path).with_context(|| format!("reading {}", path.display()))?;
     let skip = (skip as usize).min(ns.len().saturating_sub(1));
-    Ok((Percentiles::of(&ns[skip..])?, rate))
+    let stages = actor_stages(&dir.join("latency_actor.bin"), skip)?;
+    Ok((Percentiles::of(&ns[skip..])?, rate, stages))
+}
+
+fn stages_line(s: &serde_json::Value) -> String {
+    let p = |k: &str, q: &str| s[k][q].as_f64().unwrap_or(f64::NAN);
+    format!(
+        "in the actor, p50 (p99): frame seen {:.1} ({:.1}) us, decision {:.1} ({:.1}) us (CPU {:.1} ({:.1}) us), action sent {:.1} ({:.1}) us after the frame",
+        p("frame_to_actor", "p50_us"),
+        p("frame_to_actor", "p99_us"),
+        p("decision", "p50_us"),
+        p("decision", "p99_us"),
+        p("decision_cpu", "p50_us"),
+        p("decision_cpu", "p99_us"),
+        p("frame_to_action_sent", "p50_us"),
+        p("frame_to_action_sent", "p99_us"),
+    )
 }
 
 /// `gains bench loop`.
@@ -252,18 +286,20 @@ pub fn bench_loop(o: &BenchOptions) -> Result<serde_json::Value> {
         o.task, o.steps, o.skip, o.operator
     );
     let la0 = load_avg();
-    let (idle, idle_rate) = loop_run(o, "loop-idle", false)?;
+    let (idle, idle_rate, idle_stages) = loop_run(o, "loop-idle", false)?;
     println!(
         "  idle    (learner never updates)     {}  {:.0} steps/s",
         idle.line(),
         idle_rate
     );
-    let (loaded, loaded_rate) = loop_run(o, "loop-loaded", true)?;
+    println!("          {}", stages_line(&idle_stages));
+    let (loaded, loaded_rate, loaded_stages) = loop_run(o, "loop-loaded", true)?;
     println!(
         "  loaded  (learner training, utd 20)  {}  {:.0} steps/s",
         loaded.line(),
         loaded_rate
     );
+    println!("          {}", stages_line(&loaded_stages));
     let la1 = load_avg();
     println!(
         "  host load average {la0:.1} -> {la1:.1} on {} cores; goals under load: p50 <= 100 us ({}), p99 <= 500 us ({})",
@@ -275,6 +311,8 @@ pub fn bench_loop(o: &BenchOptions) -> Result<serde_json::Value> {
     Ok(serde_json::json!({
         "idle": idle,
         "loaded": loaded,
+        "idle_stages": idle_stages,
+        "loaded_stages": loaded_stages,
         "idle_steps_per_s": idle_rate,
         "loaded_steps_per_s": loaded_rate,
         "placement": placement,

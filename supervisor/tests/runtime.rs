@@ -119,7 +119,7 @@ fn pid(b: &[Option<Heartbeat>; 5], r: Role) -> u32 {
 #[test]
 fn five_processes_train_pick_cube_and_every_transition_arrives() {
     let dir = run_dir("full");
-    let cfg = write_config(&dir, "");
+    let cfg = write_config(&dir, "\n[run]\nrecord_latency = true\n");
     let out = gains()
         .args([
             "train",
@@ -173,6 +173,20 @@ fn five_processes_train_pick_cube_and_every_transition_arrives() {
     }
     assert!(dir.join("checkpoints/latest.safetensors").exists());
     assert!(dir.join("metrics.csv").exists());
+    // Recorded latencies: a round trip per step in simhost; per decided frame in the actor,
+    // frame seen <= its decision <= action sent, the decision's CPU time within its wall time.
+    let ns = |f: &str| shm_schema::process::LatencyLog::read(&dir.join(f)).unwrap();
+    let round_trips = ns("latency_loop.bin");
+    assert!(round_trips.len() >= 300, "{}", round_trips.len());
+    assert!(round_trips.iter().all(|&t| t > 0));
+    let stages = ns("latency_actor.bin");
+    assert_eq!(stages.len() % actor::STAGES, 0);
+    assert!(stages.len() / actor::STAGES >= 250, "{}", stages.len());
+    for r in stages.chunks_exact(actor::STAGES) {
+        let (seen, decision, cpu, sent) = (r[0], r[1], r[2], r[3]);
+        assert!(seen + decision <= sent, "{r:?}");
+        assert!(cpu <= decision + 20_000, "{r:?}");
+    }
     // The learner fitted the observation normalisation and wrote it for restarts and eval.
     let rc = RunConfig::load(&dir.join("config.toml")).unwrap();
     let scale = rc.agent["obs_scale"].as_array().unwrap();
