@@ -227,7 +227,7 @@ impl MlpWeights {
             infer_mm(&mut scratch.a, false, x, k0, w0, rows, k0, h);
         }
         infer_ln_silu(&scratch.a, ln0, h, &mut scratch.b);
-        let packed = hidden.filter(|p| p.len() == h.div_ceil(2) * h);
+        let packed = hidden.filter(|p| p.len() == crate::smallmm::packed_len(h, h));
         if !packed.is_some_and(|p| {
             crate::smallmm::mm_bf16(&mut scratch.a, &scratch.b, p, rows, h, h, &mut scratch.bf)
         }) {

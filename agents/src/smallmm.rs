@@ -198,30 +198,46 @@ pub(crate) fn bf16(x: f32) -> u16 {
     ((b + 0x7FFF + ((b >> 16) & 1)) >> 16) as u16
 }
 
-/// `w[k][n]` (row-major f32) as bf16 pairs along k, `[k/2][n]` u32 words (low half: even k),
-/// the operand layout of AVX-512 BF16 `vdpbf16ps`. An odd k gets a zero partner.
+/// Columns of a bf16 panel: one register tile's width (4 vectors of 16).
+pub(crate) const PANEL: usize = 64;
+
+/// Words of [`pack_bf16_pairs`]'s output for a k x n matrix.
+pub(crate) fn packed_len(k: usize, n: usize) -> usize {
+    n.div_ceil(PANEL) * k.div_ceil(2) * PANEL
+}
+
+/// `w[k][n]` (row-major f32) as bf16 pairs along k (low half: even k; an odd k gets a zero
+/// partner), the operand layout of AVX-512 BF16 `vdpbf16ps`, stored panel by panel:
+/// `[n / 64][k / 2][64]` words, the last panel zero-padded. A panel is the stream one
+/// register tile reads, so it lies contiguous in memory: weights evicted to DRAM between two
+/// decisions (the actor's case) come back at the prefetchers' pace, not a page at a time.
 pub(crate) fn pack_bf16_pairs(w: &[f32], k: usize, n: usize, out: &mut Vec<u32>) {
     assert!(w.len() >= k * n, "pack_bf16_pairs: shapes out of bounds");
+    let kp = k.div_ceil(2);
     out.clear();
-    out.resize(k.div_ceil(2) * n, 0);
-    for kk in 0..k.div_ceil(2) {
-        let o = &mut out[kk * n..(kk + 1) * n];
-        let lo = &w[2 * kk * n..(2 * kk + 1) * n];
-        let hi = (2 * kk + 1 < k).then(|| &w[(2 * kk + 1) * n..(2 * kk + 2) * n]);
-        // A weight swap repacks 2 x 64k values: by vectors where the CPU has them.
-        #[cfg(target_arch = "x86_64")]
-        let done = match hi {
-            Some(hi) if has_bf16() && std::arch::is_x86_feature_detected!("avx512bw") => {
-                // SAFETY: features checked; the three slices have n values each.
-                unsafe { x86bf::interleave(lo, hi, o) }
+    out.resize(packed_len(k, n), 0);
+    for (q, panel) in out.chunks_exact_mut(kp * PANEL).enumerate() {
+        let (j0, width) = (q * PANEL, (n - q * PANEL).min(PANEL));
+        for kk in 0..kp {
+            let o = &mut panel[kk * PANEL..kk * PANEL + width];
+            let row = |r: usize| &w[r * n + j0..r * n + j0 + width];
+            let lo = row(2 * kk);
+            let hi = (2 * kk + 1 < k).then(|| row(2 * kk + 1));
+            // A weight swap repacks 2 x 64k values: by vectors where the CPU has them.
+            #[cfg(target_arch = "x86_64")]
+            let done = match hi {
+                Some(hi) if has_bf16() && std::arch::is_x86_feature_detected!("avx512bw") => {
+                    // SAFETY: features checked; the three slices have `width` values each.
+                    unsafe { x86bf::interleave(lo, hi, o) }
+                }
+                _ => 0,
+            };
+            #[cfg(not(target_arch = "x86_64"))]
+            let done = 0;
+            for j in done..width {
+                let h = hi.map_or(0, |h| bf16(h[j]));
+                o[j] = u32::from(bf16(lo[j])) | (u32::from(h) << 16);
             }
-            _ => 0,
-        };
-        #[cfg(not(target_arch = "x86_64"))]
-        let done = 0;
-        for j in done..n {
-            let h = hi.map_or(0, |h| bf16(h[j]));
-            o[j] = u32::from(bf16(lo[j])) | (u32::from(h) << 16);
         }
     }
 }
@@ -254,7 +270,7 @@ pub(crate) fn mm_bf16(
     }
     let kp = k.div_ceil(2);
     assert!(
-        c.len() >= m * n && a.len() >= m * k && w.len() >= kp * n,
+        c.len() >= m * n && a.len() >= m * k && w.len() >= packed_len(k, n),
         "mm_bf16: shapes out of bounds"
     );
     a_bf.clear();
@@ -346,7 +362,7 @@ mod x86bf {
         unsafe { super::tiles::<_, ROWS, VECS>(&Panel { c, a, w, kp, n }, m, n) }
     }
 
-    /// `c[m][n] = a @ w` on bf16 pairs: `a` [m][kp] and `w` [kp][n] words.
+    /// `c[m][n] = a @ w` on bf16 pairs: `a` [m][kp] and `w` [n / 64][kp][64] words.
     struct Panel {
         c: *mut f32,
         a: *const u32,
@@ -360,10 +376,12 @@ mod x86bf {
         #[target_feature(enable = "avx512f,avx512bf16")]
         unsafe fn run<const R: usize>(&self, i: usize, j: usize, mask: &[u16; VECS]) {
             let (kp, ldc) = (self.kp, self.n);
-            let (c, a, w) = unsafe { (self.c.add(i * ldc + j), self.a.add(i * kp), self.w.add(j)) };
+            let (c, a) = unsafe { (self.c.add(i * ldc + j), self.a.add(i * kp)) };
+            // This tile's panel: kp rows of 64 words, contiguous.
+            let w = unsafe { self.w.add(j * kp) };
             let mut t = [[_mm512_setzero_ps(); VECS]; R];
             for p in 0..kp {
-                let wp = unsafe { w.add(p * ldc) };
+                let wp = unsafe { w.add(p * super::PANEL) };
                 let mut bv = [_mm512_setzero_si512(); VECS];
                 for (v, x) in bv.iter_mut().enumerate() {
                     *x = unsafe { _mm512_maskz_loadu_epi32(mask[v], wp.add(16 * v) as *const i32) };
@@ -444,15 +462,22 @@ mod tests {
             let w: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0..1.0)).collect();
             let mut packed = Vec::new();
             super::pack_bf16_pairs(&w, k, n, &mut packed);
-            for kk in 0..k.div_ceil(2) {
-                for j in 0..n {
+            let kp = k.div_ceil(2);
+            assert_eq!(packed.len(), n.div_ceil(64) * kp * 64);
+            for kk in 0..kp {
+                for j in 0..n.div_ceil(64) * 64 {
+                    let at = (j / 64 * kp + kk) * 64 + j % 64;
+                    if j >= n {
+                        assert_eq!(packed[at], 0, "padding, k {k} n {n} at ({kk}, {j})");
+                        continue;
+                    }
                     let hi = if 2 * kk + 1 < k {
                         super::bf16(w[(2 * kk + 1) * n + j])
                     } else {
                         0
                     };
                     let want = u32::from(super::bf16(w[2 * kk * n + j])) | (u32::from(hi) << 16);
-                    assert_eq!(packed[kk * n + j], want, "k {k} n {n} at ({kk}, {j})");
+                    assert_eq!(packed[at], want, "k {k} n {n} at ({kk}, {j})");
                 }
             }
         }
