@@ -47,6 +47,10 @@ pub struct Ablation {
     /// unused, as HIL-SERL). Not one of the paper's ablations: a diagnostic of how much a
     /// late operator's signal costs.
     pub intervention_penalty: bool,
+    /// `false`: the SAC actor maximises the mean over the critics of their atom means (TQC's
+    /// actor) instead of the minimum. Not one of the paper's ablations: a diagnostic of how
+    /// much the actor's extra pessimism on top of the truncated targets costs.
+    pub actor_min: bool,
 }
 
 impl Default for Ablation {
@@ -56,6 +60,7 @@ impl Default for Ablation {
             distributional: true,
             reward_scaled_huber: true,
             intervention_penalty: true,
+            actor_min: true,
         }
     }
 }

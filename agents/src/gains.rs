@@ -565,6 +565,22 @@ impl Agent {
         q_min_of(&self.nets.critics, s, a)
     }
 
+    /// The Q of the SAC actor loss: [`Agent::q_min`], or under `actor_min = false` the mean
+    /// over the critics, `(1/MK) sum_m sum_k z_k^m(s, a)` (TQC).
+    pub(crate) fn q_actor(&self, s: &Tensor, a: &Tensor) -> Result<Tensor, Error> {
+        if self.cfg.ablation.actor_min {
+            return self.q_min(s, a);
+        }
+        let x = Tensor::cat(&[s, a], 1)?;
+        let outs = self
+            .nets
+            .critics
+            .iter()
+            .map(|c| c.forward_frozen(&x))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Tensor::cat(&outs, 1)?.mean(1)?)
+    }
+
     /// Eq. actor loss: `E_s[alpha log pi(a_pi|s) - Q_min(s, a_pi)]`. Returns the loss and
     /// the batch's log pi (detached) for the temperature step.
     pub(crate) fn sac_actor_loss(
@@ -572,7 +588,7 @@ impl Agent {
         bt: &BatchTensors,
     ) -> Result<(Tensor, Vec<f32>), Error> {
         let (a_pi, lp) = self.sample_actions(&bt.s)?;
-        let q = self.q_min(&bt.s, &a_pi)?;
+        let q = self.q_actor(&bt.s, &a_pi)?;
         let loss = ((&lp * self.alpha() as f64)? - q)?.mean_all()?;
         Ok((loss, lp.to_vec1::<f32>()?))
     }
@@ -811,7 +827,7 @@ impl Agent {
         // The actor's sample here, not beside the critic gradients: a critic-only update
         // (`actor_every`) never needs it.
         let (a_pi, lp) = self.sample_with(&h.bt.s, &h.eps)?;
-        let q = self.q_min(&h.bt.s, &a_pi)?;
+        let q = self.q_actor(&h.bt.s, &a_pi)?;
         let loss = ((((&lp * self.alpha() as f64)? - q)?.mean_all()?) * h.frac)?;
         Ok((
             loss.backward()?,

@@ -975,3 +975,50 @@ fn the_intervention_penalty_ablation_drops_the_penalty_and_nothing_else() {
         );
     }
 }
+
+#[test]
+fn the_actor_min_switch_gives_the_actor_the_critics_mean_instead_of_their_minimum() {
+    let cfg = small(Method::Gains);
+    let off_cfg = AgentConfig {
+        ablation: Ablation {
+            actor_min: false,
+            ..Default::default()
+        },
+        ..cfg.clone()
+    };
+    // Same seed: the same critics; a few updates so the two critics differ in value.
+    let (mut on, mut off) = (Agent::new(&cfg).unwrap(), Agent::new(&off_cfg).unwrap());
+    let b = batch(&cfg, 3);
+    on.update(&b).unwrap();
+    off.update(&b).unwrap();
+    let n = cfg.batch_size;
+    let s = Tensor::from_vec(b.obs.clone(), (n, cfg.obs_dim), &Device::Cpu).unwrap();
+    let a = Tensor::from_vec(b.act.clone(), (n, cfg.act_dim), &Device::Cpu).unwrap();
+    let (q_on, q_off) = (
+        on.q_actor(&s, &a).unwrap().to_vec1::<f32>().unwrap(),
+        off.q_actor(&s, &a).unwrap().to_vec1::<f32>().unwrap(),
+    );
+    // The critics differ, so the minimum lies below the mean.
+    assert!(q_on.iter().zip(&q_off).all(|(x, y)| x <= y));
+    assert!(q_on.iter().zip(&q_off).any(|(x, y)| y - x > 1e-3));
+    for agent in [&on, &off] {
+        let q = agent.q_actor(&s, &a).unwrap().to_vec1::<f32>().unwrap();
+        let z = crate::gains::critic_atoms(&agent.nets.critics, &s, &a)
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
+        let k = cfg.quantiles;
+        for (row, &qa) in z.iter().zip(&q) {
+            let means: Vec<f32> = row
+                .chunks(k)
+                .map(|c| c.iter().sum::<f32>() / k as f32)
+                .collect();
+            let want = if agent.config().ablation.actor_min {
+                means.iter().cloned().fold(f32::INFINITY, f32::min)
+            } else {
+                means.iter().sum::<f32>() / means.len() as f32
+            };
+            assert!((qa - want).abs() < 1e-4, "{qa} vs {want}");
+        }
+    }
+}
