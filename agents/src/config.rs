@@ -5,6 +5,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::Error;
+pub use crate::nn::Precision;
 
 /// Which learner runs. GAINS is the paper's method; the others are the baselines of its
 /// "Baselines Implementation" appendix, one file each under `baselines/`.
@@ -179,11 +180,14 @@ pub struct AgentConfig {
     /// between train the critics alone (HIL-SERL's critic-to-actor ratio, `cta_ratio`). 1 =
     /// every update trains all. Not in the paper's table.
     pub actor_every: u32,
-    /// Exploration decisions run the networks' 256 x 256 layers in bf16 (f32 accumulation,
-    /// AVX-512 BF16 `vdpbf16ps`) where the CPU has it: half the decision's largest cost, at
-    /// ~0.2 % error in the candidates' scores. The learner and the deterministic policy
-    /// (evaluation) stay f32. false = f32 decisions.
-    pub bf16_explore: bool,
+    /// Arithmetic of the networks' 256 x 256 layers in exploration decisions: `int8`
+    /// (default; AVX-512 VNNI, per-column weight and per-row activation scales, bf16 where
+    /// the CPU lacks VNNI), `bf16` (AVX-512 BF16, f32 accumulation), `f32`. The learner and
+    /// the deterministic policy (evaluation) always run f32.
+    pub explore_precision: Precision,
+    /// Configs written before `explore_precision`: true = bf16, false = f32 (wins when set).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bf16_explore: Option<bool>,
     pub learning_rate: f32,
     /// Discount factor gamma.
     pub gamma: f32,
@@ -241,7 +245,8 @@ impl Default for AgentConfig {
             tau_th: 0.5,
             candidates: 16,
             actor_every: 1,
-            bf16_explore: true,
+            explore_precision: Precision::Int8,
+            bf16_explore: None,
             learning_rate: 3e-4,
             gamma: 0.97,
             polyak_tau: 0.005,
@@ -294,6 +299,15 @@ impl AgentConfig {
 
     pub fn to_toml_string(&self) -> Result<String, Error> {
         toml::to_string(self).map_err(|e| Error::Config(e.to_string()))
+    }
+
+    /// The exploration decisions' [`Precision`] (the legacy `bf16_explore` first).
+    pub fn explore_precision(&self) -> Precision {
+        match self.bf16_explore {
+            Some(true) => Precision::Bf16,
+            Some(false) => Precision::F32,
+            None => self.explore_precision,
+        }
     }
 
     /// Atoms per critic actually used: K, or 1 for scalar critics.

@@ -21,7 +21,7 @@ use crate::Error;
 use crate::baselines::{awac, hil_serl, ibrl, rlif, sirius};
 use crate::buffer::{Batch, flags};
 use crate::config::{AgentConfig, Method};
-use crate::nn::{Mlp, MlpWeights, Scratch, normal_fill};
+use crate::nn::{HiddenCopy, Mlp, MlpWeights, Precision, Scratch, normal_fill};
 use crate::ops::{self, AdamCoeffs, Moments};
 
 pub(crate) const ADAM_BETA1: f32 = 0.9;
@@ -1269,11 +1269,11 @@ pub struct Policy {
     grip_margin: f32,
     /// The discrete action of the previous decision in this episode.
     last_grip: Option<u32>,
-    /// The hidden layers in bf16 for exploration (`bf16_explore`); empty: f32.
-    critics_bf16: Vec<Vec<u32>>,
-    actor_bf16: Vec<u32>,
-    grip_bf16: Vec<u32>,
-    bf16_explore: bool,
+    /// The hidden layers' copies for exploration (`explore_precision`).
+    critics_hidden: Vec<HiddenCopy>,
+    actor_hidden: HiddenCopy,
+    grip_hidden: HiddenCopy,
+    precision: Precision,
     /// Atoms transposed for [`lower_tail_min`].
     lanes: Vec<[f32; 16]>,
 }
@@ -1322,33 +1322,33 @@ impl Policy {
             held_grip: None,
             grip_margin: cfg.gripper_margin,
             last_grip: None,
-            critics_bf16: vec![Vec::new(); m],
+            critics_hidden: vec![HiddenCopy::F32; m],
             lanes: vec![[0.0; 16]; cfg.atoms()],
-            actor_bf16: Vec::new(),
-            grip_bf16: Vec::new(),
-            bf16_explore: cfg.bf16_explore,
+            actor_hidden: HiddenCopy::F32,
+            grip_hidden: HiddenCopy::F32,
+            precision: cfg.explore_precision(),
             w,
         };
         p.repack();
         Ok(p)
     }
 
-    /// Rebuilds the bf16 copies of the hidden layers after the weights changed.
+    /// Rebuilds the reduced-precision copies of the hidden layers after the weights changed.
     fn repack(&mut self) {
-        let on = self.bf16_explore;
+        let p = self.precision;
         // Critics score candidates only under pessimistic exploration.
-        let critics = on && self.selection == Selection::Pessimistic;
-        for (c, p) in self.w.critics.iter().zip(&mut self.critics_bf16) {
-            if critics { c.hidden_bf16(p) } else { p.clear() }
-        }
-        if on {
-            self.w.actor.hidden_bf16(&mut self.actor_bf16)
+        let critics = if self.selection == Selection::Pessimistic {
+            p
         } else {
-            self.actor_bf16.clear()
+            Precision::F32
+        };
+        for (c, h) in self.w.critics.iter().zip(&mut self.critics_hidden) {
+            c.hidden_copy(critics, h);
         }
-        match self.w.grip.as_ref().filter(|_| on) {
-            Some(g) => g.hidden_bf16(&mut self.grip_bf16),
-            None => self.grip_bf16.clear(),
+        self.w.actor.hidden_copy(p, &mut self.actor_hidden);
+        match &self.w.grip {
+            Some(g) => g.hidden_copy(p, &mut self.grip_hidden),
+            None => self.grip_hidden = HiddenCopy::F32,
         }
     }
 
@@ -1403,7 +1403,7 @@ impl Policy {
         if !same {
             return Err(Error::Config("policy weights of other shapes".into()));
         }
-        self.w = w; // same shapes (checked above): the bf16 buffers fit as they are
+        self.w = w; // same shapes (checked above): the copies' buffers fit as they are
         self.repack();
         Ok(())
     }
@@ -1441,12 +1441,17 @@ impl Policy {
 
     fn act_normalized(&mut self, obs: &[f32], mode: Mode) -> Result<Decision, Error> {
         let (o, a) = (self.obs_dim, self.act_dim);
-        // Exploration may run the hidden layers in bf16; the deterministic policy never does.
+        // Exploration may run the hidden layers in int8 or bf16; the deterministic policy
+        // never does.
         let explore = mode == Mode::Explore;
-        let packed = (explore && !self.actor_bf16.is_empty()).then_some(self.actor_bf16.as_slice());
+        let hidden = if explore {
+            &self.actor_hidden
+        } else {
+            &HiddenCopy::F32
+        };
         self.w
             .actor
-            .forward_with(obs, 1, &mut self.scratch, &mut self.head, packed, 0);
+            .forward_with(obs, 1, &mut self.scratch, &mut self.head, hidden, 0);
         let mut gripper = self.gripper(obs, explore);
         if explore && let Some(g) = gripper.as_mut() {
             match self.held_grip {
@@ -1517,16 +1522,15 @@ impl Policy {
     fn score_candidates(&mut self, n: usize) {
         let k = self.atoms;
         self.score[..n].fill(f32::INFINITY);
-        for ((c, z), p) in self
+        for ((c, z), h) in self
             .w
             .critics
             .iter()
             .zip(&mut self.z)
-            .zip(&self.critics_bf16)
+            .zip(&self.critics_hidden)
         {
-            let packed = (!p.is_empty()).then_some(p.as_slice());
             // Every candidate row starts with the same observation.
-            c.forward_with(&self.x, n, &mut self.scratch, z, packed, self.obs_dim);
+            c.forward_with(&self.x, n, &mut self.scratch, z, h, self.obs_dim);
             lower_tail_min(
                 &z[..n * k],
                 k,
@@ -1539,8 +1543,12 @@ impl Policy {
 
     fn gripper(&mut self, obs: &[f32], explore: bool) -> Option<u32> {
         let g = self.w.grip.as_ref()?;
-        let packed = (explore && !self.grip_bf16.is_empty()).then_some(self.grip_bf16.as_slice());
-        g.forward_with(obs, 1, &mut self.scratch, &mut self.grip_q, packed, 0);
+        let hidden = if explore {
+            &self.grip_hidden
+        } else {
+            &HiddenCopy::F32
+        };
+        g.forward_with(obs, 1, &mut self.scratch, &mut self.grip_q, hidden, 0);
         let best = argmax(&self.grip_q);
         Some(match self.last_grip {
             Some(l) if self.grip_q[best] - self.grip_q[l as usize] < self.grip_margin => l,

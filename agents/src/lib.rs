@@ -35,6 +35,7 @@ pub mod obsnorm;
 pub mod ops;
 mod pair;
 pub mod simd;
+pub mod smalli8;
 pub(crate) mod smallmm;
 #[cfg(test)]
 mod tests;

@@ -173,30 +173,45 @@ impl MlpWeights {
 
     /// `x: [rows, in]` -> `out: [rows, out]`, no allocation once `scratch` has grown.
     pub fn forward(&self, x: &[f32], rows: usize, scratch: &mut Scratch, out: &mut [f32]) {
-        self.forward_with(x, rows, scratch, out, None, 0);
+        self.forward_with(x, rows, scratch, out, &HiddenCopy::F32, 0);
     }
 
-    /// The hidden 256 x 256 layer as bf16 pairs ([`MlpWeights::forward_with`]); empty where
-    /// the CPU has no AVX-512 BF16.
-    pub fn hidden_bf16(&self, out: &mut Vec<u32>) {
-        out.clear();
-        if crate::smallmm::has_bf16() {
-            let d = self.dims;
-            let r = d.segments()[2].1.clone();
-            crate::smallmm::pack_bf16_pairs(&self.theta[r], d.hidden, d.hidden, out);
+    /// The hidden 256 x 256 layer in `precision` for [`MlpWeights::forward_with`] (reusing
+    /// `out`'s buffers): f32 where the CPU lacks the instructions.
+    pub fn hidden_copy(&self, precision: Precision, out: &mut HiddenCopy) {
+        let d = self.dims;
+        let w = &self.theta[d.segments()[2].1.clone()];
+        match precision {
+            Precision::Int8 if crate::smalli8::has_vnni() => {
+                if !matches!(out, HiddenCopy::Int8(_)) {
+                    *out = HiddenCopy::Int8(Default::default());
+                }
+                if let HiddenCopy::Int8(p) = out {
+                    p.pack(w, d.hidden, d.hidden);
+                }
+            }
+            Precision::Int8 | Precision::Bf16 if crate::smallmm::has_bf16() => {
+                if !matches!(out, HiddenCopy::Bf16(_)) {
+                    *out = HiddenCopy::Bf16(Vec::new());
+                }
+                if let HiddenCopy::Bf16(p) = out {
+                    crate::smallmm::pack_bf16_pairs(w, d.hidden, d.hidden, p);
+                }
+            }
+            _ => *out = HiddenCopy::F32,
         }
     }
 
-    /// [`MlpWeights::forward`], with the hidden layer from [`MlpWeights::hidden_bf16`] when
-    /// `hidden` is given, and the first `shared` inputs equal in every row (candidates of one
-    /// observation): their part of the first layer is computed once.
+    /// [`MlpWeights::forward`], with the hidden layer from [`MlpWeights::hidden_copy`], and
+    /// the first `shared` inputs equal in every row (candidates of one observation): their
+    /// part of the first layer is computed once.
     pub fn forward_with(
         &self,
         x: &[f32],
         rows: usize,
         scratch: &mut Scratch,
         out: &mut [f32],
-        hidden: Option<&[u32]>,
+        hidden: &HiddenCopy,
         shared: usize,
     ) {
         let d = self.dims;
@@ -227,10 +242,21 @@ impl MlpWeights {
             infer_mm(&mut scratch.a, false, x, k0, w0, rows, k0, h);
         }
         infer_ln_silu(&scratch.a, ln0, h, &mut scratch.b);
-        let packed = hidden.filter(|p| p.len() == crate::smallmm::packed_len(h, h));
-        if !packed.is_some_and(|p| {
-            crate::smallmm::mm_bf16(&mut scratch.a, &scratch.b, p, rows, h, h, &mut scratch.bf)
-        }) {
+        let done = match hidden {
+            HiddenCopy::Int8(p) if p.is_for(h, h) => crate::smalli8::mm_i8(
+                &mut scratch.a,
+                &scratch.b,
+                p,
+                rows,
+                &mut scratch.codes,
+                &mut scratch.rows,
+            ),
+            HiddenCopy::Bf16(p) if p.len() == crate::smallmm::packed_len(h, h) => {
+                crate::smallmm::mm_bf16(&mut scratch.a, &scratch.b, p, rows, h, h, &mut scratch.bf)
+            }
+            _ => false,
+        };
+        if !done {
             infer_mm(&mut scratch.a, false, &scratch.b, h, w1, rows, h, h);
         }
         infer_ln_silu(&scratch.a, ln1, h, &mut scratch.b);
@@ -272,6 +298,30 @@ pub struct Scratch {
     a: Vec<f32>,
     b: Vec<f32>,
     bf: Vec<u32>,
+    codes: Vec<u8>,
+    rows: Vec<f32>,
+}
+
+/// Arithmetic of an exploration decision's hidden layers (`[agent] explore_precision`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Precision {
+    F32,
+    /// AVX-512 BF16 `vdpbf16ps`, f32 accumulation.
+    Bf16,
+    /// AVX-512 VNNI `vpdpbusd` (`smalli8`), bf16 where the CPU lacks VNNI.
+    #[default]
+    Int8,
+}
+
+/// A hidden layer's copy in a [`Precision`] ([`MlpWeights::hidden_copy`]).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub enum HiddenCopy {
+    /// The f32 weights themselves.
+    #[default]
+    F32,
+    Bf16(Vec<u32>),
+    Int8(crate::smalli8::PackedI8),
 }
 
 /// `dst[m, n] (+)= a[m, k] @ b[k, n]` with `a`, `b` given as (row stride, column stride) so

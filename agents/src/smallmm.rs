@@ -65,7 +65,7 @@ fn lane_masks<const V: usize>(width: usize) -> [u16; V] {
 /// One register tile of a kernel: `R` rows of C from row `i`, `V` vectors of 16 columns from
 /// column `j` (lanes outside the matrix masked off).
 #[cfg(target_arch = "x86_64")]
-trait Tile<const V: usize> {
+pub(crate) trait Tile<const V: usize> {
     /// SAFETY: rows `i..i + R` and the masked columns from `j` lie inside the kernel's shapes.
     unsafe fn run<const R: usize>(&self, i: usize, j: usize, mask: &[u16; V]);
 }
@@ -76,7 +76,11 @@ trait Tile<const V: usize> {
 /// SAFETY: `t` is valid for any tile inside m x n.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
-unsafe fn tiles<T: Tile<V>, const ROWS: usize, const V: usize>(t: &T, m: usize, n: usize) {
+pub(crate) unsafe fn tiles<T: Tile<V>, const ROWS: usize, const V: usize>(
+    t: &T,
+    m: usize,
+    n: usize,
+) {
     let mut j = 0;
     while j < n {
         let mask = lane_masks::<V>((n - j).min(16 * V));

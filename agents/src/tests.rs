@@ -837,38 +837,50 @@ fn gripper_margin_keeps_the_previous_discrete_action_until_another_is_clearly_be
     assert_eq!(run(1e9), vec![0, 0, 0, 0, 0, 0, 1]);
 }
 
-/// bf16 exploration (the decision's default where the CPU has AVX-512 BF16) stays within bf16
-/// rounding of the f32 scores, and is really used there (the scores differ in some bits).
+/// int8 exploration (the decision's default where the CPU has AVX-512 VNNI) and bf16 stay
+/// within their rounding of the f32 scores, and are really used there (the scores differ in
+/// some bits), and the legacy `bf16_explore` key still selects bf16 or f32.
 #[test]
-fn bf16_scores_track_the_f32_scores() {
+fn reduced_precision_scores_track_the_f32_scores() {
+    use crate::nn::Precision;
     let mut cfg = AgentConfig::default();
+    assert_eq!(cfg.explore_precision(), Precision::Int8);
     let agent = Agent::new(&cfg).unwrap();
     let w = agent.weights().unwrap();
-    let mut bf = crate::Policy::new(&cfg, w.clone(), 1).unwrap();
-    cfg.bf16_explore = false;
-    let mut f32p = crate::Policy::new(&cfg, w, 1).unwrap();
-    let mut rng = ChaCha8Rng::seed_from_u64(11);
-    let (o, a) = (cfg.obs_dim, cfg.act_dim);
-    let mut differs = false;
-    for _ in 0..20 {
-        let obs: Vec<f32> = (0..o).map(|_| rng.random_range(-2.0..2.0)).collect();
-        let acts: Vec<f32> = (0..16 * a).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let want = f32p.score_among(&obs, &acts).unwrap().to_vec();
-        let got = bf.score_among(&obs, &acts).unwrap();
-        let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-        for (g, w) in got.iter().zip(&want) {
-            assert!(
-                (g - w).abs() <= 0.02 * scale + 1e-4,
-                "{g} vs {w} (scale {scale})"
-            );
-            differs |= g != w;
+    cfg.explore_precision = Precision::F32;
+    let mut f32p = crate::Policy::new(&cfg, w.clone(), 1).unwrap();
+    for (p, on_this_cpu) in [
+        (Precision::Bf16, crate::smallmm::has_bf16()),
+        (
+            Precision::Int8,
+            crate::smalli8::has_vnni() || crate::smallmm::has_bf16(),
+        ),
+    ] {
+        cfg.explore_precision = p;
+        let mut low = crate::Policy::new(&cfg, w.clone(), 1).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let (o, a) = (cfg.obs_dim, cfg.act_dim);
+        let mut differs = false;
+        for _ in 0..20 {
+            let obs: Vec<f32> = (0..o).map(|_| rng.random_range(-2.0..2.0)).collect();
+            let acts: Vec<f32> = (0..16 * a).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let want = f32p.score_among(&obs, &acts).unwrap().to_vec();
+            let got = low.score_among(&obs, &acts).unwrap();
+            let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            for (g, w) in got.iter().zip(&want) {
+                assert!(
+                    (g - w).abs() <= 0.02 * scale + 1e-4,
+                    "{p:?}: {g} vs {w} (scale {scale})"
+                );
+                differs |= g != w;
+            }
         }
+        assert_eq!(differs, on_this_cpu, "{p:?} used iff the CPU has it");
     }
-    assert_eq!(
-        differs,
-        crate::smallmm::has_bf16(),
-        "bf16 path used iff the CPU has it"
-    );
+    for (legacy, want) in [(true, Precision::Bf16), (false, Precision::F32)] {
+        let c = AgentConfig::from_toml_str(&format!("bf16_explore = {legacy}")).unwrap();
+        assert_eq!(c.explore_precision(), want);
+    }
 }
 
 /// The candidates' shared observation enters the first layer once: the same result as the
@@ -891,7 +903,14 @@ fn a_shared_input_prefix_gives_the_full_forward() {
     let (mut full, mut shared) = (vec![0.0; rows * k], vec![0.0; rows * k]);
     let mut s = crate::nn::Scratch::default();
     critic.forward(&x, rows, &mut s, &mut full);
-    critic.forward_with(&x, rows, &mut s, &mut shared, None, o);
+    critic.forward_with(
+        &x,
+        rows,
+        &mut s,
+        &mut shared,
+        &crate::nn::HiddenCopy::F32,
+        o,
+    );
     for (p, q) in full.iter().zip(&shared) {
         assert!((p - q).abs() <= 1e-5 * (1.0 + p.abs()), "{p} vs {q}");
     }

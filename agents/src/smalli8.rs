@@ -1,0 +1,319 @@
+//! Int8 inference of a decision's 256 x 256 layers (AVX-512 VNNI `vpdpbusd`: 64
+//! multiply-adds per instruction, twice bf16's, from half its bytes). Weights are quantised
+//! per output column (symmetric, 127 steps), each activation row per row over its own range
+//! (255 steps from its minimum): `x W ~= sw_j (s_i sum_k u_ik q_kj + min_i sum_k q_kj)` with
+//! `x_ik ~= min_i + s_i u_ik` and `W_kj ~= sw_j q_kj`. Exploration decisions only; the
+//! learner and the deterministic (evaluation) policy stay f32.
+
+use crate::smallmm::PANEL;
+
+/// Whether [`mm_i8`] runs here (AVX-512F, BW and VNNI).
+pub(crate) fn has_vnni() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bw")
+            && std::arch::is_x86_feature_detected!("avx512vnni")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// A k x n layer in int8 for [`mm_i8`].
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct PackedI8 {
+    k: usize,
+    n: usize,
+    /// `[n / 64][k / 4][64]` words of four s8 weights (consecutive k, low byte first), the
+    /// last panel and the k beyond the matrix zero: one register tile's stream contiguous.
+    w: Vec<u32>,
+    /// Per column: max_k |W_kj| / 127 (1 for an all-zero column).
+    scale: Vec<f32>,
+    /// Per column: sum_k q_kj, padded to whole panels.
+    colsum: Vec<f32>,
+}
+
+impl PackedI8 {
+    pub(crate) fn is_for(&self, k: usize, n: usize) -> bool {
+        self.k == k && self.n == n && !self.w.is_empty()
+    }
+
+    /// Quantises row-major `w[k][n]` (finite) into `self`, reusing its buffers.
+    pub(crate) fn pack(&mut self, w: &[f32], k: usize, n: usize) {
+        assert!(w.len() >= k * n, "pack_i8: shapes out of bounds");
+        let (kq, panels) = (k.div_ceil(4), n.div_ceil(PANEL));
+        self.k = k;
+        self.n = n;
+        self.scale.clear();
+        self.scale.extend((0..n).map(|j| {
+            let m = (0..k).fold(0.0f32, |m, p| m.max(w[p * n + j].abs()));
+            if m > 0.0 { m / 127.0 } else { 1.0 }
+        }));
+        self.colsum.clear();
+        self.colsum.resize(panels * PANEL, 0.0);
+        self.w.clear();
+        self.w.resize(panels * kq * PANEL, 0);
+        for p in 0..k {
+            for j in 0..n {
+                let q = (w[p * n + j] / self.scale[j]).round().clamp(-127.0, 127.0) as i8;
+                self.colsum[j] += f32::from(q);
+                let at = ((j / PANEL) * kq + p / 4) * PANEL + j % PANEL;
+                self.w[at] |= u32::from(q as u8) << (8 * (p % 4));
+            }
+        }
+    }
+}
+
+/// `c[m][n] = a[m][k] @ W` with `W` from [`PackedI8::pack`]; `codes` and `rows` are scratch
+/// (the rows' u8 codes and their (min, step)). Returns false (doing nothing) where
+/// [`has_vnni`] is false.
+pub(crate) fn mm_i8(
+    c: &mut [f32],
+    a: &[f32],
+    w: &PackedI8,
+    m: usize,
+    codes: &mut Vec<u8>,
+    rows: &mut Vec<f32>,
+) -> bool {
+    if !has_vnni() {
+        return false;
+    }
+    let (k, n) = (w.k, w.n);
+    let kq = k.div_ceil(4);
+    assert!(
+        c.len() >= m * n && a.len() >= m * k && w.w.len() == n.div_ceil(PANEL) * kq * PANEL,
+        "mm_i8: shapes out of bounds"
+    );
+    codes.clear();
+    codes.resize(m * 4 * kq, 0);
+    rows.clear();
+    rows.resize(2 * m, 0.0);
+    for r in 0..m {
+        let x = &a[r * k..(r + 1) * k];
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: has_vnni() checked AVX-512F.
+        let (lo, hi) = unsafe { x86::range(x) };
+        #[cfg(not(target_arch = "x86_64"))]
+        let (lo, hi) = range(x);
+        let step = if hi > lo { (hi - lo) / 255.0 } else { 1.0 };
+        rows[2 * r] = lo;
+        rows[2 * r + 1] = step;
+        let out = &mut codes[r * 4 * kq..r * 4 * kq + k];
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: has_vnni() checked AVX-512F/BW; the call stays inside x and out.
+        let done = unsafe { x86::codes(x, lo, 1.0 / step, out) };
+        #[cfg(not(target_arch = "x86_64"))]
+        let done = 0;
+        for (o, &v) in out.iter_mut().zip(x).skip(done) {
+            *o = ((v - lo) / step).round().clamp(0.0, 255.0) as u8;
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: has_vnni() checked the CPU; the assert bounds every access.
+    unsafe {
+        x86::mm(c.as_mut_ptr(), codes.as_ptr(), rows.as_ptr(), w, m, kq, n)
+    };
+    true
+}
+
+/// (min, max) of a row.
+fn range(x: &[f32]) -> (f32, f32) {
+    x.iter()
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), &v| {
+            (l.min(v), h.max(v))
+        })
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use std::arch::x86_64::*;
+
+    use super::PackedI8;
+    use crate::smallmm::{PANEL, Tile, tiles};
+
+    const ROWS: usize = 4;
+    const VECS: usize = 4;
+
+    /// [`super::range`] 16 lanes at a time.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn range(x: &[f32]) -> (f32, f32) {
+        let n = x.len() / 16 * 16;
+        let (mut lo, mut hi) = (
+            _mm512_set1_ps(f32::INFINITY),
+            _mm512_set1_ps(f32::NEG_INFINITY),
+        );
+        for i in (0..n).step_by(16) {
+            let v = unsafe { _mm512_loadu_ps(x.as_ptr().add(i)) };
+            lo = _mm512_min_ps(lo, v);
+            hi = _mm512_max_ps(hi, v);
+        }
+        let (l, h) = super::range(&x[n..]);
+        (
+            _mm512_reduce_min_ps(lo).min(l),
+            _mm512_reduce_max_ps(hi).max(h),
+        )
+    }
+
+    /// `out[i] = round((x[i] - lo) * inv)` saturated to u8, 16 at a time; returns how many
+    /// it wrote (the caller does the tail the same way).
+    #[target_feature(enable = "avx512f,avx512bw")]
+    pub(super) unsafe fn codes(x: &[f32], lo: f32, inv: f32, out: &mut [u8]) -> usize {
+        let n = x.len().min(out.len()) / 16 * 16;
+        let (l, s) = (_mm512_set1_ps(lo), _mm512_set1_ps(inv));
+        for i in (0..n).step_by(16) {
+            unsafe {
+                let v = _mm512_mul_ps(_mm512_sub_ps(_mm512_loadu_ps(x.as_ptr().add(i)), l), s);
+                // Round to nearest (the default mode), then unsigned saturation to 0..255.
+                let q = _mm512_max_epi32(_mm512_cvtps_epi32(v), _mm512_setzero_si512());
+                let b = _mm512_cvtusepi32_epi8(q);
+                _mm_storeu_si128(out.as_mut_ptr().add(i) as *mut __m128i, b);
+            }
+        }
+        n
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    pub(super) unsafe fn mm(
+        c: *mut f32,
+        codes: *const u8,
+        rows: *const f32,
+        w: &PackedI8,
+        m: usize,
+        kq: usize,
+        n: usize,
+    ) {
+        let p = Panel {
+            c,
+            codes,
+            rows,
+            w: w.w.as_ptr(),
+            scale: w.scale.as_ptr(),
+            colsum: w.colsum.as_ptr(),
+            kq,
+            n,
+        };
+        // SAFETY: the caller checked every tile of m x n.
+        unsafe { tiles::<_, ROWS, VECS>(&p, m, n) }
+    }
+
+    struct Panel {
+        c: *mut f32,
+        codes: *const u8,
+        rows: *const f32,
+        w: *const u32,
+        scale: *const f32,
+        colsum: *const f32,
+        kq: usize,
+        n: usize,
+    }
+
+    impl Tile<VECS> for Panel {
+        #[inline]
+        #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+        unsafe fn run<const R: usize>(&self, i: usize, j: usize, mask: &[u16; VECS]) {
+            let (kq, ldc) = (self.kq, self.n);
+            // This tile's panel: kq rows of 64 words, contiguous.
+            let w = unsafe { self.w.add(j * kq) };
+            let (a, c) = unsafe { (self.codes.add(i * 4 * kq), self.c.add(i * ldc + j)) };
+            let mut t = [[_mm512_setzero_si512(); VECS]; R];
+            for p in 0..kq {
+                let wp = unsafe { w.add(p * PANEL) };
+                let mut bv = [_mm512_setzero_si512(); VECS];
+                for (v, x) in bv.iter_mut().enumerate() {
+                    *x = unsafe { _mm512_loadu_si512(wp.add(16 * v) as *const __m512i) };
+                }
+                for (r, row) in t.iter_mut().enumerate() {
+                    let q = unsafe { (a.add(r * 4 * kq + 4 * p) as *const i32).read_unaligned() };
+                    let av = _mm512_set1_epi32(q);
+                    for (x, bx) in row.iter_mut().zip(&bv) {
+                        *x = _mm512_dpbusd_epi32(*x, av, *bx);
+                    }
+                }
+            }
+            for (r, row) in t.iter().enumerate() {
+                let (lo, step) =
+                    unsafe { (*self.rows.add(2 * (i + r)), *self.rows.add(2 * (i + r) + 1)) };
+                let (lo, step) = (_mm512_set1_ps(lo), _mm512_set1_ps(step));
+                for (v, x) in row.iter().enumerate() {
+                    // Padded to whole panels: full loads, masked stores.
+                    let (sw, cs) = unsafe {
+                        (
+                            _mm512_maskz_loadu_ps(mask[v], self.scale.add(j + 16 * v)),
+                            _mm512_loadu_ps(self.colsum.add(j + 16 * v)),
+                        )
+                    };
+                    let y = _mm512_fmadd_ps(_mm512_cvtepi32_ps(*x), step, _mm512_mul_ps(cs, lo));
+                    unsafe {
+                        _mm512_mask_storeu_ps(
+                            c.add(r * ldc + 16 * v),
+                            mask[v],
+                            _mm512_mul_ps(y, sw),
+                        )
+                    };
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn int8_product_is_within_its_quantisation_of_the_exact_one() {
+        if !super::has_vnni() {
+            return; // the bf16 or f32 path runs there
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for &(m, k, n) in &[
+            (16, 256, 256),
+            (1, 256, 256),
+            (5, 7, 70),
+            (3, 256, 25),
+            (9, 40, 64),
+        ] {
+            // SiLU-like activations (mostly positive), small weights, one all-zero column.
+            let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-0.3..3.0)).collect();
+            let mut b: Vec<f32> = (0..k * n).map(|_| rng.random_range(-0.1..0.1)).collect();
+            for p in 0..k {
+                b[p * n] = 0.0;
+            }
+            let mut packed = super::PackedI8::default();
+            packed.pack(&b, k, n);
+            assert!(packed.is_for(k, n));
+            let (mut codes, mut rows) = (Vec::new(), Vec::new());
+            let mut got = vec![f32::NAN; m * n + 1];
+            got[m * n] = 42.0;
+            assert!(super::mm_i8(
+                &mut got, &a, &packed, m, &mut codes, &mut rows
+            ));
+            assert_eq!(got[m * n], 42.0, "wrote past C");
+            for i in 0..m {
+                let row = &a[i * k..(i + 1) * k];
+                let (lo, hi) = row
+                    .iter()
+                    .fold((f32::MAX, f32::MIN), |(l, h), &v| (l.min(v), h.max(v)));
+                let s = (hi - lo) / 255.0;
+                for j in 0..n {
+                    let sw = (0..k).fold(0.0f32, |mx, p| mx.max(b[p * n + j].abs())) / 127.0;
+                    let exact: f64 = (0..k).map(|p| row[p] as f64 * b[p * n + j] as f64).sum();
+                    // Each product errs by at most |x| sw/2 + (|w| + sw/2) s/2.
+                    let bound: f32 = (0..k)
+                        .map(|p| {
+                            row[p].abs() * sw / 2.0 + (b[p * n + j].abs() + sw / 2.0) * s / 2.0
+                        })
+                        .sum();
+                    let g = got[i * n + j];
+                    assert!(
+                        (g as f64 - exact).abs() <= bound as f64 + 1e-5,
+                        "{m}x{k}x{n} ({i}, {j}): {g} vs {exact} (bound {bound})"
+                    );
+                    if j == 0 {
+                        assert_eq!(g, 0.0, "an all-zero column");
+                    }
+                }
+            }
+        }
+    }
+}
