@@ -31,6 +31,8 @@ pub struct PackedI8 {
     scale: Vec<f32>,
     /// Per column: sum_k q_kj, padded to whole panels.
     colsum: Vec<f32>,
+    /// Scratch of `pack`: 1 / scale.
+    inv: Vec<f32>,
 }
 
 impl PackedI8 {
@@ -38,29 +40,50 @@ impl PackedI8 {
         self.k == k && self.n == n && !self.w.is_empty()
     }
 
-    /// Quantises row-major `w[k][n]` (finite) into `self`, reusing its buffers.
+    /// Quantises row-major `w[k][n]` (finite) into `self`, reusing its buffers: an actor
+    /// repacks four layers at every weight swap, so by vectors where the CPU has them.
     pub(crate) fn pack(&mut self, w: &[f32], k: usize, n: usize) {
         assert!(w.len() >= k * n, "pack_i8: shapes out of bounds");
         let (kq, panels) = (k.div_ceil(4), n.div_ceil(PANEL));
         self.k = k;
         self.n = n;
         self.scale.clear();
-        self.scale.extend((0..n).map(|j| {
-            let m = (0..k).fold(0.0f32, |m, p| m.max(w[p * n + j].abs()));
-            if m > 0.0 { m / 127.0 } else { 1.0 }
-        }));
+        self.scale.resize(n, 0.0);
+        for row in w[..k * n].chunks_exact(n) {
+            for (m, &x) in self.scale.iter_mut().zip(row) {
+                // Not f32::max: its NaN rule keeps this loop scalar (the weights are finite).
+                *m = if x.abs() > *m { x.abs() } else { *m };
+            }
+        }
+        let mut inv = std::mem::take(&mut self.inv);
+        inv.clear();
+        inv.resize(n, 0.0);
+        for (s, i) in self.scale.iter_mut().zip(&mut inv) {
+            *s = if *s > 0.0 { *s / 127.0 } else { 1.0 };
+            *i = 1.0 / *s;
+        }
         self.colsum.clear();
         self.colsum.resize(panels * PANEL, 0.0);
         self.w.clear();
         self.w.resize(panels * kq * PANEL, 0);
+        #[cfg(target_arch = "x86_64")]
+        if has_vnni() && k.is_multiple_of(4) && n.is_multiple_of(16) {
+            // SAFETY: has_vnni() checked AVX-512F/BW; the shapes are the buffers' own.
+            unsafe { x86::pack(w, k, n, &inv, &mut self.w, &mut self.colsum) };
+            self.inv = inv;
+            return;
+        }
         for p in 0..k {
             for j in 0..n {
-                let q = (w[p * n + j] / self.scale[j]).round().clamp(-127.0, 127.0) as i8;
-                self.colsum[j] += f32::from(q);
+                let q = (w[p * n + j] * inv[j])
+                    .round_ties_even()
+                    .clamp(-127.0, 127.0) as i32;
+                self.colsum[j] += q as f32;
                 let at = ((j / PANEL) * kq + p / 4) * PANEL + j % PANEL;
-                self.w[at] |= u32::from(q as u8) << (8 * (p % 4));
+                self.w[at] |= u32::from(q as i8 as u8) << (8 * (p % 4));
             }
         }
+        self.inv = inv;
     }
 }
 
@@ -133,6 +156,48 @@ mod x86 {
 
     const ROWS: usize = 4;
     const VECS: usize = 4;
+
+    /// [`super::PackedI8::pack`] for k a multiple of 4 and n of 16: each quad of rows, 16
+    /// columns at a time, rounded to nearest even, clamped to -127..=127, straight into the
+    /// panel words, the column sums alongside.
+    #[target_feature(enable = "avx512f,avx512bw")]
+    pub(super) unsafe fn pack(
+        w: &[f32],
+        k: usize,
+        n: usize,
+        inv: &[f32],
+        out: &mut [u32],
+        colsum: &mut [f32],
+    ) {
+        let kq = k / 4;
+        assert!(w.len() >= k * n && inv.len() >= n && out.len() >= n.div_ceil(PANEL) * kq * PANEL);
+        let (lo, hi, byte) = (
+            _mm512_set1_epi32(-127),
+            _mm512_set1_epi32(127),
+            _mm512_set1_epi32(0xff),
+        );
+        for j in (0..n).step_by(16) {
+            let iv = unsafe { _mm512_loadu_ps(inv.as_ptr().add(j)) };
+            let mut sum = _mm512_setzero_si512();
+            for g in 0..kq {
+                let mut word = _mm512_setzero_si512();
+                for t in 0..4 {
+                    let x = unsafe { _mm512_loadu_ps(w.as_ptr().add((4 * g + t) * n + j)) };
+                    let q = _mm512_cvtps_epi32(_mm512_mul_ps(x, iv));
+                    let q = _mm512_min_epi32(_mm512_max_epi32(q, lo), hi);
+                    sum = _mm512_add_epi32(sum, q);
+                    let b = _mm512_and_si512(q, byte);
+                    word = _mm512_or_si512(
+                        word,
+                        _mm512_sllv_epi32(b, _mm512_set1_epi32(8 * t as i32)),
+                    );
+                }
+                let at = ((j / PANEL) * kq + g) * PANEL + j % PANEL;
+                unsafe { _mm512_storeu_si512(out.as_mut_ptr().add(at) as *mut __m512i, word) };
+            }
+            unsafe { _mm512_storeu_ps(colsum.as_mut_ptr().add(j), _mm512_cvtepi32_ps(sum)) };
+        }
+    }
 
     /// [`super::range`] 16 lanes at a time.
     #[target_feature(enable = "avx512f")]
