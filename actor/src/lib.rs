@@ -65,6 +65,10 @@ pub struct Actor {
     staged: Option<PolicyWeights>,
     /// The policy's action for a frame, computed while teleop decides (keyed by frame id).
     precomputed: Option<(shm_schema::StepId, [f32; MAX_ACT])>,
+    /// Time each decision (`[run] record_latency`) into `last_decision`: the frame, wall and
+    /// CPU nanoseconds.
+    pub time_decisions: bool,
+    pub last_decision: (shm_schema::StepId, u64, u64),
 }
 
 impl Actor {
@@ -90,6 +94,8 @@ impl Actor {
             weight_swaps: 0,
             staged: None,
             precomputed: None,
+            time_decisions: false,
+            last_decision: (shm_schema::StepId::default(), 0, 0),
         })
     }
 
@@ -186,7 +192,18 @@ impl Actor {
         if f.has(frame::FIRST) {
             self.policy.new_episode();
         }
+        // The thread CPU clock is a system call: only when a bench records the stages.
+        let t0 = self
+            .time_decisions
+            .then(|| (shm_schema::now_ns(), shm_schema::thread_cpu_ns()));
         let d = self.policy.act(f.obs(), PolicyMode::Explore)?;
+        if let Some((t, c)) = t0 {
+            self.last_decision = (
+                f.id,
+                shm_schema::now_ns() - t,
+                shm_schema::thread_cpu_ns() - c,
+            );
+        }
         let mut a = [0.0; MAX_ACT];
         write_env_action(&d, &mut a, self.n_cont);
         Ok(a)
@@ -375,6 +392,7 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     let mut latency = LatencyLog::new(&ctx.cfg, 1 << 16);
     // The round trip's part in here, per decided frame (see `STAGES`).
     let mut stages = LatencyLog::new(&ctx.cfg, (STAGES * (rc.steps as usize + 4096)).min(1 << 24));
+    actor.time_decisions = stages.is_some();
     let mut seen_ns = 0u64;
     let mut offered_ns = 0u64;
     // A version published before we subscribed came from the history (late join): no sample.
@@ -442,11 +460,9 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
                 && lag > 0
                 && actor.transitions_made() > warmup
                 && utd * (actor.transitions_made() - warmup) > learner_updates + lag;
-            let (t_decide, c_decide) = (shm_schema::now_ns(), shm_schema::thread_cpu_ns());
             if !repeat && !behind {
                 actor.precompute(&f)?;
             }
-            let (t_decided, c_decided) = (shm_schema::now_ns(), shm_schema::thread_cpu_ns());
             if (repeat || iv_ready || waited) && !behind {
                 let swaps = actor.weight_swaps;
                 let m = actor.on_frame(&f, iv.as_ref(), &mut outbox)?;
@@ -455,14 +471,17 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
                 actions
                     .send_copy(m)
                     .map_err(|e| anyhow::anyhow!("sending an action: {e:?}"))?;
+                // This frame's decision, wherever it ran (ahead of the operator's message, or
+                // in on_frame after a staged swap).
+                let (id, wall, cpu) = actor.last_decision;
                 if let Some(s) = stages.as_mut()
                     && !repeat
-                    && !f.has(frame::DONE)
+                    && id.same_step(&f.id)
                 {
                     let sent = shm_schema::now_ns();
                     s.record(seen_ns.saturating_sub(f.publish_ns));
-                    s.record(t_decided - t_decide);
-                    s.record(c_decided - c_decide);
+                    s.record(wall);
+                    s.record(cpu);
                     s.record(sent.saturating_sub(f.publish_ns));
                 }
                 let _ = watchdog.notify();

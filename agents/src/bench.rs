@@ -177,8 +177,8 @@ pub fn run_learner_bench(opts: &BenchOptions, run_dir: &Path) -> Result<BenchRep
     }
     let skip = opts.decision_warmup.min(dec.len() - 1);
     let mut evict = vec![0u8; EVICT_BYTES];
-    let mut cold = Vec::with_capacity(opts.decisions / 4);
-    for i in 0..opts.decisions / 4 {
+    let mut cold = Vec::with_capacity(opts.decisions / 4 + 1);
+    for i in 0..opts.decisions / 4 + 1 {
         // Dirty every line: the decision's data leaves this core's caches.
         for line in evict.chunks_exact_mut(64) {
             line[0] = line[0].wrapping_add(i as u8 | 1);
@@ -189,7 +189,8 @@ pub fn run_learner_bench(opts: &BenchOptions, run_dir: &Path) -> Result<BenchRep
         cold.push(t.elapsed().as_secs_f64());
         std::hint::black_box(d);
     }
-    let (cold_med, cold_p99) = percentiles(cold[(skip / 4).min(cold.len() - 1)..].to_vec());
+    let cold_skip = (skip / 4).min(cold.len().saturating_sub(1));
+    let (cold_med, cold_p99) = percentiles(cold[cold_skip..].to_vec());
     let (dec_med, dec_p99) = percentiles(dec[skip..].to_vec());
     let (dec_cpu_med, dec_cpu_p99) = percentiles(dec_cpu[skip..].to_vec());
 

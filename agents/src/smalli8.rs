@@ -40,18 +40,29 @@ impl PackedI8 {
         self.k == k && self.n == n && !self.w.is_empty()
     }
 
-    /// Quantises row-major `w[k][n]` (finite) into `self`, reusing its buffers: an actor
-    /// repacks four layers at every weight swap, so by vectors where the CPU has them.
+    /// Quantises row-major `w[k][n]` into `self`, reusing its buffers: an actor repacks four
+    /// layers at every weight swap, so by vectors where the CPU has them. Weights that are
+    /// not all finite leave it empty ([`PackedI8::is_for`] false): the f32 layer then runs
+    /// and carries the NaN to the watchdog instead of a quantised, finite-looking action.
     pub(crate) fn pack(&mut self, w: &[f32], k: usize, n: usize) {
+        self.pack_with(w, k, n, has_vnni());
+    }
+
+    /// [`PackedI8::pack`], by vectors only if `vector` (and the CPU has them).
+    fn pack_with(&mut self, w: &[f32], k: usize, n: usize, vector: bool) {
         assert!(w.len() >= k * n, "pack_i8: shapes out of bounds");
         let (kq, panels) = (k.div_ceil(4), n.div_ceil(PANEL));
         self.k = k;
         self.n = n;
+        if !w[..k * n].iter().all(|x| x.is_finite()) {
+            self.w.clear();
+            return;
+        }
         self.scale.clear();
         self.scale.resize(n, 0.0);
         for row in w[..k * n].chunks_exact(n) {
             for (m, &x) in self.scale.iter_mut().zip(row) {
-                // Not f32::max: its NaN rule keeps this loop scalar (the weights are finite).
+                // Not f32::max: its NaN rule keeps this loop scalar (all finite, checked).
                 *m = if x.abs() > *m { x.abs() } else { *m };
             }
         }
@@ -67,7 +78,7 @@ impl PackedI8 {
         self.w.clear();
         self.w.resize(panels * kq * PANEL, 0);
         #[cfg(target_arch = "x86_64")]
-        if has_vnni() && k.is_multiple_of(4) && n.is_multiple_of(16) {
+        if vector && has_vnni() && k.is_multiple_of(4) && n.is_multiple_of(16) {
             // SAFETY: has_vnni() checked AVX-512F/BW; the shapes are the buffers' own.
             unsafe { x86::pack(w, k, n, &inv, &mut self.w, &mut self.colsum) };
             self.inv = inv;
@@ -128,7 +139,10 @@ pub(crate) fn mm_i8(
         #[cfg(not(target_arch = "x86_64"))]
         let done = 0;
         for (o, &v) in out.iter_mut().zip(x).skip(done) {
-            *o = ((v - lo) / step).round().clamp(0.0, 255.0) as u8;
+            // As the vector part: times the reciprocal, to nearest even.
+            *o = ((v - lo) * (1.0 / step))
+                .round_ties_even()
+                .clamp(0.0, 255.0) as u8;
         }
     }
     #[cfg(target_arch = "x86_64")]
@@ -300,17 +314,19 @@ mod x86 {
                     unsafe { (*self.rows.add(2 * (i + r)), *self.rows.add(2 * (i + r) + 1)) };
                 let (lo, step) = (_mm512_set1_ps(lo), _mm512_set1_ps(step));
                 for (v, x) in row.iter().enumerate() {
-                    // Padded to whole panels: full loads, masked stores.
+                    // colsum is padded to whole panels; scale and C are masked past n
+                    // (wrapping_add: a fully masked vector's address may lie past the
+                    // buffer, and is never touched).
                     let (sw, cs) = unsafe {
                         (
-                            _mm512_maskz_loadu_ps(mask[v], self.scale.add(j + 16 * v)),
+                            _mm512_maskz_loadu_ps(mask[v], self.scale.wrapping_add(j + 16 * v)),
                             _mm512_loadu_ps(self.colsum.add(j + 16 * v)),
                         )
                     };
                     let y = _mm512_fmadd_ps(_mm512_cvtepi32_ps(*x), step, _mm512_mul_ps(cs, lo));
                     unsafe {
                         _mm512_mask_storeu_ps(
-                            c.add(r * ldc + 16 * v),
+                            c.wrapping_add(r * ldc + 16 * v),
                             mask[v],
                             _mm512_mul_ps(y, sw),
                         )
@@ -337,9 +353,11 @@ mod tests {
             (5, 7, 70),
             (3, 256, 25),
             (9, 40, 64),
+            (4, 32, 80),
         ] {
-            // SiLU-like activations (mostly positive), small weights, one all-zero column.
-            let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-0.3..3.0)).collect();
+            // Activations far from 0 (a wrong column sum, times the row's minimum, shows),
+            // small weights, one all-zero column.
+            let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(1.0..3.0)).collect();
             let mut b: Vec<f32> = (0..k * n).map(|_| rng.random_range(-0.1..0.1)).collect();
             for p in 0..k {
                 b[p * n] = 0.0;
@@ -347,6 +365,10 @@ mod tests {
             let mut packed = super::PackedI8::default();
             packed.pack(&b, k, n);
             assert!(packed.is_for(k, n));
+            // The vector pack is the scalar one, byte for byte.
+            let mut scalar = super::PackedI8::default();
+            scalar.pack_with(&b, k, n, false);
+            assert_eq!(packed, scalar, "{m}x{k}x{n}");
             let (mut codes, mut rows) = (Vec::new(), Vec::new());
             let mut got = vec![f32::NAN; m * n + 1];
             got[m * n] = 42.0;
@@ -380,5 +402,20 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn weights_that_are_not_finite_are_not_quantised() {
+        let mut w = vec![0.01f32; 64 * 64];
+        w[100] = f32::NAN;
+        let mut p = super::PackedI8::default();
+        p.pack(&w, 64, 64);
+        assert!(
+            !p.is_for(64, 64),
+            "the f32 layer must run (and carry the NaN)"
+        );
+        w[100] = 0.02;
+        p.pack(&w, 64, 64);
+        assert!(p.is_for(64, 64));
     }
 }

@@ -152,6 +152,8 @@ mod x86 {
         acc: bool,
     }
 
+    // Masked loads and stores take their addresses by wrapping_add: a fully masked vector's
+    // may lie past the buffer, and is never touched.
     impl<const VECS: usize> super::Tile<VECS> for Panel {
         #[inline]
         #[target_feature(enable = "avx512f")]
@@ -168,7 +170,9 @@ mod x86 {
             if self.acc {
                 for (r, row) in t.iter_mut().enumerate() {
                     for (v, x) in row.iter_mut().enumerate() {
-                        *x = unsafe { _mm512_maskz_loadu_ps(mask[v], c.add(r * ldc + 16 * v)) };
+                        *x = unsafe {
+                            _mm512_maskz_loadu_ps(mask[v], c.wrapping_add(r * ldc + 16 * v))
+                        };
                     }
                 }
             }
@@ -176,7 +180,7 @@ mod x86 {
                 let bp = unsafe { b.add(p * self.ldb) };
                 let mut bv = [_mm512_setzero_ps(); VECS];
                 for (v, x) in bv.iter_mut().enumerate() {
-                    *x = unsafe { _mm512_maskz_loadu_ps(mask[v], bp.add(16 * v)) };
+                    *x = unsafe { _mm512_maskz_loadu_ps(mask[v], bp.wrapping_add(16 * v)) };
                 }
                 for (r, row) in t.iter_mut().enumerate() {
                     let av = _mm512_set1_ps(unsafe { *a.add(r * self.lda + p) });
@@ -187,7 +191,7 @@ mod x86 {
             }
             for (r, row) in t.iter().enumerate() {
                 for (v, x) in row.iter().enumerate() {
-                    unsafe { _mm512_mask_storeu_ps(c.add(r * ldc + 16 * v), mask[v], *x) };
+                    unsafe { _mm512_mask_storeu_ps(c.wrapping_add(r * ldc + 16 * v), mask[v], *x) };
                 }
             }
         }
@@ -402,7 +406,7 @@ mod x86bf {
             }
             for (r, row) in t.iter().enumerate() {
                 for (v, x) in row.iter().enumerate() {
-                    unsafe { _mm512_mask_storeu_ps(c.add(r * ldc + 16 * v), mask[v], *x) };
+                    unsafe { _mm512_mask_storeu_ps(c.wrapping_add(r * ldc + 16 * v), mask[v], *x) };
                 }
             }
         }

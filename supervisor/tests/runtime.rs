@@ -184,7 +184,9 @@ fn five_processes_train_pick_cube_and_every_transition_arrives() {
     assert!(stages.len() / actor::STAGES >= 250, "{}", stages.len());
     for r in stages.chunks_exact(actor::STAGES) {
         let (seen, decision, cpu, sent) = (r[0], r[1], r[2], r[3]);
-        assert!(seen + decision <= sent, "{r:?}");
+        // A decision of 256-wide networks takes microseconds, never nothing (with the
+        // operator of this run, most are computed ahead of its message).
+        assert!(decision >= 1_000 && seen + decision <= sent, "{r:?}");
         assert!(cpu <= decision + 20_000, "{r:?}");
     }
     // The learner fitted the observation normalisation and wrote it for restarts and eval.
