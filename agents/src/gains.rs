@@ -1255,6 +1255,8 @@ pub struct Policy {
     scratch: Scratch,
     head: Vec<f32>,
     eps: Vec<f32>,
+    /// The actor's standard deviations of one decision.
+    sigma: Vec<f32>,
     x: Vec<f32>,
     z: Vec<Vec<f32>>,
     score: Vec<f32>,
@@ -1310,6 +1312,7 @@ impl Policy {
             scratch: Scratch::default(),
             head: vec![0.0; 2 * a],
             eps: vec![0.0; n * a],
+            sigma: vec![0.0; a],
             x: vec![0.0; n * (o + a)],
             z: vec![vec![0.0; n * cfg.atoms()]; m],
             score: vec![0.0; n],
@@ -1481,13 +1484,21 @@ impl Policy {
         };
         normal_fill(&mut self.rng, &mut self.eps[..samples * a]);
         let oa = o + a;
-        for c in 0..samples {
-            let row = &mut self.x[c * oa..(c + 1) * oa];
-            row[..o].copy_from_slice(obs);
-            for i in 0..a {
-                let ls = self.head[a + i].clamp(ops::LOG_STD_MIN, ops::LOG_STD_MAX);
-                row[o + i] = (self.head[i] + ls.exp() * self.eps[c * a + i]).tanh();
+        // a_c = tanh(mu + sigma eps_c): sigma once, the 16 x 6 tanh at once.
+        let (mu, log_std) = self.head[..2 * a].split_at(a);
+        for (s, &ls) in self.sigma.iter_mut().zip(log_std) {
+            *s = ls.clamp(ops::LOG_STD_MIN, ops::LOG_STD_MAX).exp();
+        }
+        let pre = &mut self.eps[..samples * a];
+        for e in pre.chunks_exact_mut(a) {
+            for ((e, &m), &s) in e.iter_mut().zip(mu).zip(&self.sigma) {
+                *e = m + s * *e;
             }
+        }
+        crate::smallmm::tanh_in_place(pre);
+        for (row, act) in self.x.chunks_exact_mut(oa).zip(pre.chunks_exact(a)) {
+            row[..o].copy_from_slice(obs);
+            row[o..].copy_from_slice(act);
         }
         if self.selection == Selection::Single {
             return Ok(Decision {

@@ -498,6 +498,25 @@ mod tests {
     }
 
     #[test]
+    fn tanh_in_place_is_libm_tanh_within_1e_6() {
+        for n in [1usize, 15, 16, 17, 96, 1000] {
+            let x: Vec<f32> = (0..n).map(|i| -12.0 + 24.0 * i as f32 / n as f32).collect();
+            let mut y = x.clone();
+            super::tanh_in_place(&mut y);
+            for (a, b) in x.iter().zip(&y) {
+                assert!(
+                    (a.tanh() - b).abs() <= 1e-6,
+                    "tanh({a}): {b} vs {}",
+                    a.tanh()
+                );
+            }
+        }
+        let mut tiny = [1e-8f32, -3e-5, 0.0];
+        super::tanh_in_place(&mut tiny);
+        assert!(tiny.iter().all(|t| t.abs() < 1e-4));
+    }
+
+    #[test]
     fn matches_the_naive_product_on_every_tail() {
         if !std::arch::is_x86_feature_detected!("avx512f") {
             return; // the caller's fallback (gemm) runs there; nothing of ours to check
@@ -550,6 +569,21 @@ pub(crate) fn ln_silu(x: &[f32], p: &[f32], h: usize, out: &mut [f32]) -> bool {
     false
 }
 
+/// `v[i] = tanh(v[i])`: `1 - 2 / (e^{2x} + 1)` on the AVX-512 `exp` of [`ln_silu`] where the
+/// CPU has it (within 1e-6 of libm's on the candidates' range), libm's otherwise. A
+/// decision squashes its 16 candidates' 96 action values at once.
+pub(crate) fn tanh_in_place(v: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: AVX-512F checked; the kernel stays inside v.
+        unsafe { x86ln::tanh_in_place(v) };
+        return;
+    }
+    for x in v {
+        *x = x.tanh();
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 mod x86ln {
     use std::arch::x86_64::*;
@@ -586,6 +620,19 @@ mod x86ln {
             _mm512_add_ps(f, _mm512_set1_ps(1.0)),
         );
         _mm512_scalef_ps(e, n)
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn tanh_in_place(v: &mut [f32]) {
+        let (one, two) = (_mm512_set1_ps(1.0), _mm512_set1_ps(2.0));
+        for c in v.chunks_mut(16) {
+            let m = ((1u32 << c.len()) - 1) as u16;
+            let x = unsafe { _mm512_maskz_loadu_ps(m, c.as_ptr()) };
+            // exp clamps at 88: tanh saturates to +-1 long before 2x gets there.
+            let e = exp(_mm512_mul_ps(x, two));
+            let t = _mm512_sub_ps(one, _mm512_div_ps(two, _mm512_add_ps(e, one)));
+            unsafe { _mm512_mask_storeu_ps(c.as_mut_ptr(), m, t) };
+        }
     }
 
     #[target_feature(enable = "avx512f")]
