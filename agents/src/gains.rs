@@ -571,14 +571,9 @@ impl Agent {
         if self.cfg.ablation.actor_min {
             return self.q_min(s, a);
         }
-        let x = Tensor::cat(&[s, a], 1)?;
-        let outs = self
-            .nets
-            .critics
-            .iter()
-            .map(|c| c.forward_frozen(&x))
-            .collect::<Result<Vec<_>, _>>()?;
-        Ok(Tensor::cat(&outs, 1)?.mean(1)?)
+        let means = critic_means_frozen(&self.nets.critics, s, a)?;
+        let m = means.len() as f64;
+        Ok((Tensor::stack(&means, 0)?.sum(0)? / m)?)
     }
 
     /// Eq. actor loss: `E_s[alpha log pi(a_pi|s) - Q_min(s, a_pi)]`. Returns the loss and
@@ -947,16 +942,23 @@ pub(crate) fn critic_atoms(critics: &[Mlp], s: &Tensor, a: &Tensor) -> Result<Te
 /// `min_m mean_k z_k^m(s, a)` over the given critics: `[B]`. The critics are frozen (no
 /// parameter gradient; the actor loss only needs dQ/da).
 pub(crate) fn q_min_of(critics: &[Mlp], s: &Tensor, a: &Tensor) -> Result<Tensor, Error> {
-    let x = Tensor::cat(&[s, a], 1)?;
     let mut q: Option<Tensor> = None;
-    for c in critics {
-        let qm = c.forward_frozen(&x)?.mean(1)?;
+    for qm in critic_means_frozen(critics, s, a)? {
         q = Some(match q {
             None => qm,
             Some(p) => p.minimum(&qm)?,
         });
     }
     q.ok_or_else(|| Error::Config("method has no critics".into()))
+}
+
+/// `mean_k z_k^m(s, a)` of each critic, frozen (gradients flow only into `a`): M x `[B]`.
+fn critic_means_frozen(critics: &[Mlp], s: &Tensor, a: &Tensor) -> Result<Vec<Tensor>, Error> {
+    let x = Tensor::cat(&[s, a], 1)?;
+    critics
+        .iter()
+        .map(|c| Ok(c.forward_frozen(&x)?.mean(1)?))
+        .collect()
 }
 
 /// `log pi(a|s)` of given actions under the tanh-Gaussian head `out: [B, 2A]`: `[B]`

@@ -181,25 +181,26 @@ impl MlpWeights {
     pub fn hidden_copy(&self, precision: Precision, out: &mut HiddenCopy) {
         let d = self.dims;
         let w = &self.theta[d.segments()[2].1.clone()];
-        match precision {
-            Precision::Int8 if crate::smalli8::has_vnni() => {
-                if !matches!(out, HiddenCopy::Int8(_)) {
-                    *out = HiddenCopy::Int8(Default::default());
-                }
-                if let HiddenCopy::Int8(p) = out {
-                    p.pack(w, d.hidden, d.hidden);
-                }
+        // The previous copy's buffers, when of the same kind, are reused.
+        *out = match (precision, std::mem::take(out)) {
+            (Precision::Int8, old) if crate::smalli8::has_vnni() => {
+                let mut p = match old {
+                    HiddenCopy::Int8(p) => p,
+                    _ => Default::default(),
+                };
+                p.pack(w, d.hidden, d.hidden);
+                HiddenCopy::Int8(p)
             }
-            Precision::Int8 | Precision::Bf16 if crate::smallmm::has_bf16() => {
-                if !matches!(out, HiddenCopy::Bf16(_)) {
-                    *out = HiddenCopy::Bf16(Vec::new());
-                }
-                if let HiddenCopy::Bf16(p) = out {
-                    crate::smallmm::pack_bf16_pairs(w, d.hidden, d.hidden, p);
-                }
+            (Precision::Int8 | Precision::Bf16, old) if crate::smallmm::has_bf16() => {
+                let mut p = match old {
+                    HiddenCopy::Bf16(p) => p,
+                    _ => Vec::new(),
+                };
+                crate::smallmm::pack_bf16_pairs(w, d.hidden, d.hidden, &mut p);
+                HiddenCopy::Bf16(p)
             }
-            _ => *out = HiddenCopy::F32,
-        }
+            _ => HiddenCopy::F32,
+        };
     }
 
     /// [`MlpWeights::forward`], with the hidden layer from [`MlpWeights::hidden_copy`], and

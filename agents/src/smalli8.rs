@@ -109,9 +109,25 @@ pub(crate) fn mm_i8(
     codes: &mut Vec<u8>,
     rows: &mut Vec<f32>,
 ) -> bool {
-    if !has_vnni() {
-        return false;
+    #[cfg(target_arch = "x86_64")]
+    if has_vnni() {
+        mm_i8_x86(c, a, w, m, codes, rows);
+        return true;
     }
+    let _ = (c, a, w, m, codes, rows);
+    false
+}
+
+/// [`mm_i8`] where [`has_vnni`] holds.
+#[cfg(target_arch = "x86_64")]
+fn mm_i8_x86(
+    c: &mut [f32],
+    a: &[f32],
+    w: &PackedI8,
+    m: usize,
+    codes: &mut Vec<u8>,
+    rows: &mut Vec<f32>,
+) {
     let (k, n) = (w.k, w.n);
     let kq = k.div_ceil(4);
     assert!(
@@ -124,36 +140,25 @@ pub(crate) fn mm_i8(
     rows.resize(2 * m, 0.0);
     for r in 0..m {
         let x = &a[r * k..(r + 1) * k];
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: has_vnni() checked AVX-512F.
+        // SAFETY (both calls): has_vnni() checked AVX-512F/BW; they stay inside x and out.
         let (lo, hi) = unsafe { x86::range(x) };
-        #[cfg(not(target_arch = "x86_64"))]
-        let (lo, hi) = range(x);
         let step = if hi > lo { (hi - lo) / 255.0 } else { 1.0 };
         rows[2 * r] = lo;
         rows[2 * r + 1] = step;
         let out = &mut codes[r * 4 * kq..r * 4 * kq + k];
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: has_vnni() checked AVX-512F/BW; the call stays inside x and out.
-        let done = unsafe { x86::codes(x, lo, 1.0 / step, out) };
-        #[cfg(not(target_arch = "x86_64"))]
-        let done = 0;
+        let inv = 1.0 / step;
+        let done = unsafe { x86::codes(x, lo, inv, out) };
         for (o, &v) in out.iter_mut().zip(x).skip(done) {
             // As the vector part: times the reciprocal, to nearest even.
-            *o = ((v - lo) * (1.0 / step))
-                .round_ties_even()
-                .clamp(0.0, 255.0) as u8;
+            *o = ((v - lo) * inv).round_ties_even().clamp(0.0, 255.0) as u8;
         }
     }
-    #[cfg(target_arch = "x86_64")]
     // SAFETY: has_vnni() checked the CPU; the assert bounds every access.
-    unsafe {
-        x86::mm(c.as_mut_ptr(), codes.as_ptr(), rows.as_ptr(), w, m, kq, n)
-    };
-    true
+    unsafe { x86::mm(c.as_mut_ptr(), codes.as_ptr(), rows.as_ptr(), w, m, kq, n) };
 }
 
-/// (min, max) of a row.
+/// (min, max) of a row (the vector range's tail).
+#[cfg(target_arch = "x86_64")]
 fn range(x: &[f32]) -> (f32, f32) {
     x.iter()
         .fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), &v| {
