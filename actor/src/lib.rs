@@ -67,8 +67,8 @@ pub struct Actor {
     precomputed: Option<(shm_schema::StepId, [f32; MAX_ACT])>,
     /// Time each decision (`[run] record_latency`) into `last_decision`: the frame, wall and
     /// CPU nanoseconds.
-    pub time_decisions: bool,
-    pub last_decision: (shm_schema::StepId, u64, u64),
+    time_decisions: bool,
+    last_decision: (shm_schema::StepId, u64, u64),
 }
 
 impl Actor {
