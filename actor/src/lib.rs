@@ -393,7 +393,10 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     // The round trip's part in here, per decided frame (see `STAGES`).
     let mut stages = LatencyLog::new(&ctx.cfg, (STAGES * (rc.steps as usize + 4096)).min(1 << 24));
     actor.time_decisions = stages.is_some();
-    let mut seen_ns = 0u64;
+    // The current step's first copy: its id, publish time and when it was seen here (simhost
+    // publishes a step again for late joiners while nobody answers; the stages count from
+    // the first copy, on which the decision ran).
+    let mut first_seen = (shm_schema::StepId::default(), 0u64, 0u64);
     let mut offered_ns = 0u64;
     // A version published before we subscribed came from the history (late join): no sample.
     let subscribed_ns = shm_schema::now_ns();
@@ -408,7 +411,9 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     while !ctx.stopping() {
         while let Some(f) = frames.receive()? {
             frame = Some(*f);
-            seen_ns = shm_schema::now_ns();
+            if !first_seen.0.same_step(&f.id) {
+                first_seen = (f.id, f.publish_ns, shm_schema::now_ns());
+            }
         }
         while let Some(i) = ivs.receive()? {
             iv = Some(*i);
@@ -478,11 +483,11 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
                     && !repeat
                     && id.same_step(&f.id)
                 {
-                    let sent = shm_schema::now_ns();
-                    s.record(seen_ns.saturating_sub(f.publish_ns));
+                    let (sent, (_, published, seen)) = (shm_schema::now_ns(), first_seen);
+                    s.record(seen.saturating_sub(published));
                     s.record(wall);
                     s.record(cpu);
-                    s.record(sent.saturating_sub(f.publish_ns));
+                    s.record(sent.saturating_sub(published));
                 }
                 let _ = watchdog.notify();
                 shm_schema::hand_off();
