@@ -196,7 +196,11 @@ impl Actor {
         let t0 = self
             .time_decisions
             .then(|| (shm_schema::now_ns(), shm_schema::thread_cpu_ns()));
-        let d = self.policy.act(f.obs(), PolicyMode::Explore)?;
+        let mut a = [0.0; MAX_ACT];
+        let n = self.n_cont;
+        let gripper = self
+            .policy
+            .act_into(f.obs(), PolicyMode::Explore, &mut a[..n])?;
         if let Some((t, c)) = t0 {
             self.last_decision = (
                 f.id,
@@ -204,8 +208,7 @@ impl Actor {
                 shm_schema::thread_cpu_ns() - c,
             );
         }
-        let mut a = [0.0; MAX_ACT];
-        write_env_action(&d, &mut a, self.n_cont);
+        clamp_env_action(&mut a, n, gripper);
         Ok(a)
     }
 
@@ -330,13 +333,14 @@ impl Actor {
     }
 }
 
-/// The env's action layout: continuous in [-1, 1], then the discrete component.
-pub fn write_env_action(d: &agents::Decision, out: &mut [f32; MAX_ACT], n_cont: usize) {
-    for (o, a) in out[..n_cont].iter_mut().zip(&d.action) {
+/// The env's action layout in place: `out[..n_cont]` holds the policy's continuous action,
+/// kept in [-1, 1]; the discrete component follows.
+fn clamp_env_action(out: &mut [f32; MAX_ACT], n_cont: usize, gripper: Option<u32>) {
+    for o in &mut out[..n_cont] {
         // tanh output is in (-1, 1); guard the boundary against rounding.
-        *o = a.clamp(-1.0, 1.0);
+        *o = o.clamp(-1.0, 1.0);
     }
-    if let Some(g) = d.gripper {
+    if let Some(g) = gripper {
         out[n_cont] = g as f32;
     }
 }

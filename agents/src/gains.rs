@@ -1172,6 +1172,14 @@ impl PolicyWeights {
         v
     }
 
+    /// Each network's parameters in the blob's order (actor, critics, grip, bc).
+    fn thetas_mut(&mut self) -> impl Iterator<Item = &mut Vec<f32>> {
+        std::iter::once(&mut self.actor.theta)
+            .chain(self.critics.iter_mut().map(|c| &mut c.theta))
+            .chain(self.grip.iter_mut().map(|g| &mut g.theta))
+            .chain(self.bc.iter_mut().map(|b| &mut b.theta))
+    }
+
     /// Inverse of [`PolicyWeights::to_flat`] for an agent built from `cfg`.
     pub fn from_flat(cfg: &AgentConfig, v: &[f32]) -> Result<Self, Error> {
         let bad = |m: &str| Error::Input(format!("policy weights: {m}"));
@@ -1376,17 +1384,12 @@ impl Policy {
             return Err(bad("other networks than this policy's"));
         }
         let w = &mut self.w;
-        let mut parts: Vec<&mut Vec<f32>> = Vec::with_capacity(hdr.critics + 3);
-        parts.push(&mut w.actor.theta);
-        parts.extend(w.critics.iter_mut().map(|c| &mut c.theta));
-        parts.extend(w.grip.iter_mut().map(|g| &mut g.theta));
-        parts.extend(w.bc.iter_mut().map(|b| &mut b.theta));
-        let total: usize = FlatHeader::LEN + parts.iter().map(|p| p.len()).sum::<usize>();
+        let total: usize = FlatHeader::LEN + w.thetas_mut().map(|p| p.len()).sum::<usize>();
         if v.len() != total {
             return Err(bad("length does not match this policy's shapes"));
         }
         let mut at = FlatHeader::LEN;
-        for p in parts {
+        for p in w.thetas_mut() {
             let n = p.len();
             p.copy_from_slice(&v[at..at + n]);
             at += n;
@@ -1418,6 +1421,19 @@ impl Policy {
     /// exploration); IBRL and the other baselines as in [`Selection`]. Eval: `tanh(mu)`.
     /// The gripper action is the discrete critic's argmax.
     pub fn act(&mut self, obs: &[f32], mode: Mode) -> Result<Decision, Error> {
+        let mut action = vec![0.0; self.act_dim];
+        let gripper = self.act_into(obs, mode, &mut action)?;
+        Ok(Decision { action, gripper })
+    }
+
+    /// [`Policy::act`] without allocating (the actor's control path): writes the continuous
+    /// action into `action` (`act_dim` values) and returns the discrete one.
+    pub fn act_into(
+        &mut self,
+        obs: &[f32],
+        mode: Mode,
+        action: &mut [f32],
+    ) -> Result<Option<u32>, Error> {
         let o = self.obs_dim;
         if obs.len() != o {
             return Err(Error::Input(format!(
@@ -1425,12 +1441,19 @@ impl Policy {
                 obs.len()
             )));
         }
+        if action.len() != self.act_dim {
+            return Err(Error::Input(format!(
+                "room for {} action values, the policy has {}",
+                action.len(),
+                self.act_dim
+            )));
+        }
         if obs.iter().any(|v| !v.is_finite()) {
             return Err(Error::Input("observation is not finite".into()));
         }
         let mut nobs = std::mem::take(&mut self.nobs);
         self.normalize(obs, &mut nobs);
-        let d = self.act_normalized(&nobs, mode);
+        let d = self.act_normalized(&nobs, mode, action);
         self.nobs = nobs;
         d
     }
@@ -1444,7 +1467,12 @@ impl Policy {
         }
     }
 
-    fn act_normalized(&mut self, obs: &[f32], mode: Mode) -> Result<Decision, Error> {
+    fn act_normalized(
+        &mut self,
+        obs: &[f32],
+        mode: Mode,
+        action: &mut [f32],
+    ) -> Result<Option<u32>, Error> {
         let (o, a) = (self.obs_dim, self.act_dim);
         // Exploration may run the hidden layers in int8 or bf16; the deterministic policy
         // never does.
@@ -1475,8 +1503,10 @@ impl Policy {
         }
         self.last_grip = gripper;
         if mode == Mode::Eval {
-            let action = self.head[..a].iter().map(|m| m.tanh()).collect();
-            return Ok(Decision { action, gripper });
+            for (d, m) in action.iter_mut().zip(&self.head[..a]) {
+                *d = m.tanh();
+            }
+            return Ok(gripper);
         }
         let n = self.candidates;
         let samples = if self.selection == Selection::Ibrl {
@@ -1503,10 +1533,8 @@ impl Policy {
             row[o..].copy_from_slice(act);
         }
         if self.selection == Selection::Single {
-            return Ok(Decision {
-                action: self.x[o..oa].to_vec(),
-                gripper,
-            });
+            action.copy_from_slice(&self.x[o..oa]);
+            return Ok(gripper);
         }
         if self.selection == Selection::Ibrl {
             let bc = self
@@ -1514,21 +1542,16 @@ impl Policy {
                 .bc
                 .as_ref()
                 .ok_or_else(|| Error::Config("IBRL policy without BC weights".into()))?;
-            let mut bc_out = vec![0.0f32; a];
-            bc.forward(obs, 1, &mut self.scratch, &mut bc_out);
+            // The BC action lands in the second candidate's row (its tanh in place).
             let row = &mut self.x[oa..2 * oa];
             row[..o].copy_from_slice(obs);
-            row[o..]
-                .iter_mut()
-                .zip(&bc_out)
-                .for_each(|(d, v)| *d = v.tanh());
+            bc.forward(obs, 1, &mut self.scratch, &mut row[o..]);
+            row[o..].iter_mut().for_each(|v| *v = v.tanh());
         }
         self.score_candidates(n);
         let best = argmax(&self.score[..n]);
-        Ok(Decision {
-            action: self.x[best * oa + o..(best + 1) * oa].to_vec(),
-            gripper,
-        })
+        action.copy_from_slice(&self.x[best * oa + o..(best + 1) * oa]);
+        Ok(gripper)
     }
 
     /// `score[c] = min_m mean(sort(z^m(s, a_c))[..lower])`.
