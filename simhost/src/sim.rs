@@ -227,18 +227,17 @@ impl Sim {
 
     /// Positions of a free joint's body: writes (pos, quat w-first) into qpos.
     pub fn set_free_joint(&mut self, joint: &str, pos: DVec3, quat: DQuat) -> Result<(), SimError> {
-        let j = self
-            .model
-            .name_to_id(MjtObjBase::mjOBJ_JOINT, joint)
-            .ok_or_else(|| SimError::MissingName {
-                kind: "joint",
-                name: joint.to_string(),
-            })?;
-        let adr = unsafe { *self.model.ffi().jnt_qposadr.add(j) as usize };
+        let j = self.id(MjtObjBase::mjOBJ_JOINT, joint)?;
+        self.set_free_joint_at(self.joint_qpos_adr(j), pos, quat);
+        Ok(())
+    }
+
+    /// [`Sim::set_free_joint`] by the joint's qpos address ([`Sim::joint_qpos_adr`]): a reset
+    /// looks no name up (a lookup allocates the C string).
+    pub fn set_free_joint_at(&mut self, adr: usize, pos: DVec3, quat: DQuat) {
         let q = self.data.qpos_mut();
         q[adr..adr + 3].copy_from_slice(&pos.to_array());
         q[adr + 3..adr + 7].copy_from_slice(&[quat.w, quat.x, quat.y, quat.z]);
-        Ok(())
     }
 
     pub fn id(&self, kind: MjtObjBase, name: &str) -> Result<usize, SimError> {

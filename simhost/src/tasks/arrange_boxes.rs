@@ -185,6 +185,8 @@ pub fn build() -> Result<(Sim, Box<dyn Task>), SimError> {
 
 pub struct ArrangeBoxes {
     boxes: [usize; N_BOXES],
+    /// The boxes' free joints in qpos.
+    box_qpos: [usize; N_BOXES],
     /// Box-to-pad distances after the last evaluation (or reset): the dense reward's d^(t-1).
     prev_dist: [f64; N_BOXES],
 }
@@ -193,12 +195,14 @@ const JOINTS: [&str; N_BOXES] = ["box0", "box1", "box2"];
 
 impl ArrangeBoxes {
     pub fn new(sim: &Sim) -> Result<Self, SimError> {
-        let mut boxes = [0; N_BOXES];
-        for (b, name) in boxes.iter_mut().zip(JOINTS) {
+        let (mut boxes, mut box_qpos) = ([0; N_BOXES], [0; N_BOXES]);
+        for ((b, q), name) in boxes.iter_mut().zip(&mut box_qpos).zip(JOINTS) {
             *b = sim.id(MjtObjBase::mjOBJ_BODY, name)?;
+            *q = sim.joint_qpos_adr(sim.id(MjtObjBase::mjOBJ_JOINT, name)?);
         }
         Ok(Self {
             boxes,
+            box_qpos,
             prev_dist: [0.0; N_BOXES],
         })
     }
@@ -355,7 +359,11 @@ impl Task for ArrangeBoxes {
             // A cube looks the same every quarter turn: +-45 degrees covers all yaws.
             let yaw = rng.random_range(-quarter..quarter);
             // Names are fixed by SCENE, so this cannot fail.
-            let _ = sim.set_free_joint(JOINTS[i], p.extend(HALF), DQuat::from_rotation_z(yaw));
+            sim.set_free_joint_at(
+                self.box_qpos[i],
+                p.extend(HALF),
+                DQuat::from_rotation_z(yaw),
+            );
             self.prev_dist[i] = dist_to_target(i, *p);
         }
     }

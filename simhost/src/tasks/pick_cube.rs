@@ -72,7 +72,8 @@ pub fn build() -> Result<(Sim, Box<dyn Task>), SimError> {
 
 pub struct PickCube {
     cube_body: usize,
-    cube_joint: String,
+    /// The cube's free joint in qpos.
+    cube_qpos: usize,
     z_init: f64,
 }
 
@@ -80,7 +81,7 @@ impl PickCube {
     pub fn new(sim: &Sim) -> Result<Self, SimError> {
         Ok(Self {
             cube_body: sim.id(MjtObjBase::mjOBJ_BODY, "cube")?,
-            cube_joint: "cube".into(),
+            cube_qpos: sim.joint_qpos_adr(sim.id(MjtObjBase::mjOBJ_JOINT, "cube")?),
             z_init: HALF,
         })
     }
@@ -114,8 +115,7 @@ impl Task for PickCube {
             ),
         };
         let pos = DVec3::new(x, y, HALF);
-        // Name is fixed by SCENE, so this cannot fail.
-        let _ = sim.set_free_joint(&self.cube_joint, pos, DQuat::from_rotation_z(yaw));
+        sim.set_free_joint_at(self.cube_qpos, pos, DQuat::from_rotation_z(yaw));
         self.z_init = HALF;
     }
 
