@@ -117,16 +117,19 @@ impl Actor {
         }
         let (shift, scale) = blob[..2 * n].split_at(n);
         let identity = shift.iter().all(|&x| x == 0.0) && scale.iter().all(|&x| x == 1.0);
-        let (want_shift, want_scale) = if identity {
-            (Vec::new(), Vec::new())
+        // Compared in place: every swap passes here, a new normalisation once per run.
+        let renormed = if identity {
+            !self.cfg.obs_shift.is_empty() || !self.cfg.obs_scale.is_empty()
         } else {
-            (shift.to_vec(), scale.to_vec())
+            shift != self.cfg.obs_shift.as_slice() || scale != self.cfg.obs_scale.as_slice()
         };
-        let renormed = want_shift != self.cfg.obs_shift || want_scale != self.cfg.obs_scale;
         if renormed {
             // The learner fitted its normalisation: policies from now on use it.
-            self.cfg.obs_shift = want_shift;
-            self.cfg.obs_scale = want_scale;
+            (self.cfg.obs_shift, self.cfg.obs_scale) = if identity {
+                (Vec::new(), Vec::new())
+            } else {
+                (shift.to_vec(), scale.to_vec())
+            };
         }
         let flat = &blob[2 * n..];
         if !renormed && swap == WeightSwap::Step && self.weight_swaps > 0 {

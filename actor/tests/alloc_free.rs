@@ -1,12 +1,14 @@
 //! The actor's per-step work allocates nothing once warm: deciding ahead of the operator,
-//! merging an intervention, building and labelling transitions, closing episodes.
+//! merging an intervention, building and labelling transitions, closing episodes, and
+//! swapping in each new weights version the learner publishes.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::collections::VecDeque;
 
 use actor::Actor;
-use agents::AgentConfig;
+use agents::{Agent, AgentConfig};
+use shm_schema::config::WeightSwap;
 use shm_schema::{EpisodeEnd, Frame, Intervention, Reason, Source, TransitionMsg, frame};
 
 struct Counting;
@@ -111,16 +113,36 @@ fn episode(a: &mut Actor, ep: u64, len: u32, out: &mut VecDeque<TransitionMsg>) 
     decided
 }
 
+/// The learner's blob (`learner::weights_blob`): its normalisation, then the weights of an
+/// agent seeded `seed` stamped with `version`.
+fn blob(cfg: &AgentConfig, seed: u64, version: u64) -> Vec<f32> {
+    let mut w = Agent::new(&AgentConfig {
+        seed,
+        ..cfg.clone()
+    })
+    .unwrap()
+    .weights()
+    .unwrap();
+    w.version = version;
+    let mut v = vec![0.05; OBS];
+    v.extend(std::iter::repeat_n(1.5, OBS));
+    v.extend(w.to_flat());
+    v
+}
+
 #[test]
 fn steps_allocate_nothing_once_warm() {
     let cfg = AgentConfig {
         obs_dim: OBS,
         ..AgentConfig::default()
     };
+    let blobs: Vec<Vec<f32>> = (1..=8).map(|v| blob(&cfg, 20 + v, v)).collect();
     let mut a = Actor::new(cfg, false, 11).unwrap();
     // The actor's outbox is preallocated by its loop the same way.
     let mut out: VecDeque<TransitionMsg> = VecDeque::with_capacity(8192);
     let mut warm = 0;
+    // The first version brings the fitted normalisation (a new policy, once).
+    a.offer_weights(&blobs[0], WeightSwap::Step).unwrap();
     for ep in 0..2 {
         warm += episode(&mut a, ep, 20, &mut out);
     }
@@ -128,15 +150,21 @@ fn steps_allocate_nothing_once_warm() {
     let before = ALLOCS.with(|c| c.get());
     let mut steps = 0;
     for ep in 2..8 {
+        // A newer version between episodes, swapped in place.
+        a.offer_weights(&blobs[ep as usize - 1], WeightSwap::Step)
+            .unwrap();
         steps += episode(&mut a, ep, 20, &mut out);
     }
     let n = ALLOCS.with(|c| c.get()) - before;
-    assert_eq!(n, 0, "{n} allocations in {steps} steps");
-    // The steps did what they do: transitions came out, interventions among them.
+    assert_eq!(n, 0, "{n} allocations in {steps} steps and 6 weight swaps");
+    // The steps did what they do: transitions came out, interventions among them, and
+    // every version was taken.
     assert!(out.len() >= 6 * 19, "{} transitions", out.len());
     let iv = out
         .iter()
         .filter(|t| t.flags & agents::flags::INTERVENTION != 0)
         .count();
     assert!(iv >= 6 * 4, "{iv} intervention transitions");
+    assert_eq!(a.weights_version(), 7);
+    assert_eq!(a.weight_swaps, 7);
 }
