@@ -61,8 +61,12 @@ pub struct Actor {
     pub successes: u64,
     pub intervention_steps: u64,
     pub weight_swaps: u64,
-    /// Weights waiting for an episode end (`WeightSwap::Episode`).
-    staged: Option<PolicyWeights>,
+    /// Weights waiting for an episode end (`WeightSwap::Episode`): the newest offered blob,
+    /// kept in one reused buffer, and whether it needs a new policy (first weights, or a new
+    /// normalisation) instead of an in-place copy.
+    staged: Vec<f32>,
+    staged_version: Option<u64>,
+    staged_renew: bool,
     /// The policy's action for a frame, computed while teleop decides (keyed by frame id).
     precomputed: Option<(shm_schema::StepId, [f32; MAX_ACT])>,
     /// Time each decision (`[run] record_latency`) into `last_decision`: the frame, wall and
@@ -92,7 +96,9 @@ impl Actor {
             successes: 0,
             intervention_steps: 0,
             weight_swaps: 0,
-            staged: None,
+            staged: Vec::new(),
+            staged_version: None,
+            staged_renew: false,
             precomputed: None,
             time_decisions: false,
             last_decision: (shm_schema::StepId::default(), 0, 0),
@@ -123,6 +129,16 @@ impl Actor {
         } else {
             shift != self.cfg.obs_shift.as_slice() || scale != self.cfg.obs_scale.as_slice()
         };
+        let flat = &blob[2 * n..];
+        // Same shapes and normalisation as the running policy: copied in place, no allocation.
+        let in_place = !renormed && self.weight_swaps > 0;
+        // Checked before anything changes: a malformed blob leaves the actor as it was.
+        let (v, new) = if in_place {
+            (self.policy.check_flat(flat)?, None)
+        } else {
+            let w = PolicyWeights::from_flat(&self.cfg, flat)?;
+            (w.version, Some(w))
+        };
         if renormed {
             // The learner fitted its normalisation: policies from now on use it.
             (self.cfg.obs_shift, self.cfg.obs_scale) = if identity {
@@ -131,27 +147,39 @@ impl Actor {
                 (shift.to_vec(), scale.to_vec())
             };
         }
-        let flat = &blob[2 * n..];
-        if !renormed && swap == WeightSwap::Step && self.weight_swaps > 0 {
-            // The common case: same shapes and normalisation, copy in place.
-            let v = flat.get(..2).map_or(0, |h| {
-                h[0].to_bits() as u64 | ((h[1].to_bits() as u64) << 32)
-            });
-            if v > self.policy.version() {
+        let newest = self.staged_version.unwrap_or(0).max(self.policy.version());
+        if in_place && v <= newest {
+            return Ok(());
+        }
+        match (swap, new) {
+            (WeightSwap::Step, Some(w)) => self.swap(w)?,
+            (WeightSwap::Step, None) => {
                 self.policy.load_flat(flat)?;
                 self.weight_swaps += 1;
             }
-            return Ok(());
-        }
-        let w = PolicyWeights::from_flat(&self.cfg, flat)?;
-        if !renormed && w.version <= self.policy.version() && self.weight_swaps > 0 {
-            return Ok(());
-        }
-        match swap {
-            WeightSwap::Step => self.swap(w)?,
-            WeightSwap::Episode => self.staged = Some(w),
+            (WeightSwap::Episode, _) => {
+                self.staged.clear();
+                self.staged.extend_from_slice(flat);
+                self.staged_version = Some(v);
+                self.staged_renew |= !in_place;
+            }
         }
         Ok(())
+    }
+
+    /// Swaps the staged weights in (an episode's first frame).
+    fn swap_staged(&mut self) -> Result<()> {
+        if self.staged_version.take().is_none() {
+            return Ok(());
+        }
+        if std::mem::take(&mut self.staged_renew) {
+            let w = PolicyWeights::from_flat(&self.cfg, &self.staged)?;
+            self.swap(w)
+        } else {
+            self.policy.load_flat(&self.staged)?;
+            self.weight_swaps += 1;
+            Ok(())
+        }
     }
 
     fn swap(&mut self, w: PolicyWeights) -> Result<()> {
@@ -223,7 +251,7 @@ impl Actor {
             || known(self.last.map(|l| l.id))
             || known(self.precomputed.map(|p| p.0))
             // Staged weights swap in at this frame, before its decision.
-            || (f.has(frame::FIRST) && self.staged.is_some())
+            || (f.has(frame::FIRST) && self.staged_version.is_some())
         {
             return Ok(());
         }
@@ -256,9 +284,7 @@ impl Actor {
             }
             self.episodes += 1;
             self.last_discrete = 0.0;
-            if let Some(w) = self.staged.take() {
-                self.swap(w)?;
-            }
+            self.swap_staged()?;
         } else if let Some(prev) = self.last {
             let applied = Source::from_u32(f.applied_source);
             // The held-back transition learns what came next.

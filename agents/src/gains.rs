@@ -1369,32 +1369,42 @@ impl Policy {
         self.w.version
     }
 
+    /// Whether `v` is a blob [`Policy::load_flat`] takes (header and length; nothing is
+    /// copied): its version, or why not.
+    pub fn check_flat(&self, v: &[f32]) -> Result<u64, Error> {
+        let bad = |m: &str| Error::Input(format!("policy weights: {m}"));
+        let hdr = FlatHeader::parse(v)?;
+        let w = &self.w;
+        if hdr.critics != w.critics.len()
+            || hdr.has_grip != w.grip.is_some()
+            || hdr.has_bc != w.bc.is_some()
+        {
+            return Err(bad("other networks than this policy's"));
+        }
+        let nets = std::iter::once(&w.actor)
+            .chain(&w.critics)
+            .chain(&w.grip)
+            .chain(&w.bc);
+        if v.len() != FlatHeader::LEN + nets.map(|n| n.theta.len()).sum::<usize>() {
+            return Err(bad("length does not match this policy's shapes"));
+        }
+        Ok(hdr.version)
+    }
+
     /// Takes newer weights of the same shapes, keeping the RNG and any held exploratory
     /// discrete action (an actor swapping weights mid-episode).
     /// Copies a blob in [`PolicyWeights::to_flat`]'s layout into this policy's weights in
     /// place: no allocation, so an actor swaps versions at a step boundary for the cost of
     /// one copy. The networks must have this policy's shapes.
     pub fn load_flat(&mut self, v: &[f32]) -> Result<(), Error> {
-        let bad = |m: &str| Error::Input(format!("policy weights: {m}"));
-        let hdr = FlatHeader::parse(v)?;
-        if hdr.critics != self.w.critics.len()
-            || hdr.has_grip != self.w.grip.is_some()
-            || hdr.has_bc != self.w.bc.is_some()
-        {
-            return Err(bad("other networks than this policy's"));
-        }
-        let w = &mut self.w;
-        let total: usize = FlatHeader::LEN + w.thetas_mut().map(|p| p.len()).sum::<usize>();
-        if v.len() != total {
-            return Err(bad("length does not match this policy's shapes"));
-        }
+        let version = self.check_flat(v)?;
         let mut at = FlatHeader::LEN;
-        for p in w.thetas_mut() {
+        for p in self.w.thetas_mut() {
             let n = p.len();
             p.copy_from_slice(&v[at..at + n]);
             at += n;
         }
-        w.version = hdr.version;
+        self.w.version = version;
         self.repack();
         Ok(())
     }
