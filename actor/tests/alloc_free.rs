@@ -2,8 +2,6 @@
 //! merging an intervention, building and labelling transitions, closing episodes, and
 //! swapping in each new weights version the learner publishes.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 use std::collections::VecDeque;
 
 use actor::Actor;
@@ -11,43 +9,8 @@ use agents::{Agent, AgentConfig};
 use shm_schema::config::WeightSwap;
 use shm_schema::{EpisodeEnd, Frame, Intervention, Reason, Source, TransitionMsg, frame};
 
-struct Counting;
-
-thread_local! {
-    // Const-initialised, no destructor: usable from inside the allocator.
-    static ALLOCS: Cell<u64> = const { Cell::new(0) };
-}
-
-fn count() {
-    let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
-}
-
-// SAFETY: every call is forwarded to the system allocator unchanged; only a thread-local
-// counter is bumped on the way.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        count();
-        // SAFETY: the caller's contract is passed on as it is.
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn alloc_zeroed(&self, l: Layout) -> *mut u8 {
-        count();
-        // SAFETY: as above.
-        unsafe { System.alloc_zeroed(l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        count();
-        // SAFETY: as above.
-        unsafe { System.realloc(p, l, n) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        // SAFETY: as above.
-        unsafe { System.dealloc(p, l) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
+#[path = "../../shm-schema/tests/common/counting.rs"]
+mod counting;
 
 const OBS: usize = 29;
 
@@ -132,39 +95,45 @@ fn blob(cfg: &AgentConfig, seed: u64, version: u64) -> Vec<f32> {
 
 #[test]
 fn steps_allocate_nothing_once_warm() {
-    let cfg = AgentConfig {
-        obs_dim: OBS,
-        ..AgentConfig::default()
-    };
-    let blobs: Vec<Vec<f32>> = (1..=8).map(|v| blob(&cfg, 20 + v, v)).collect();
-    let mut a = Actor::new(cfg, false, 11).unwrap();
-    // The actor's outbox is preallocated by its loop the same way.
-    let mut out: VecDeque<TransitionMsg> = VecDeque::with_capacity(8192);
-    let mut warm = 0;
-    // The first version brings the fitted normalisation (a new policy, once).
-    a.offer_weights(&blobs[0], WeightSwap::Step).unwrap();
-    for ep in 0..2 {
-        warm += episode(&mut a, ep, 20, &mut out);
+    counting::check();
+    for swap in [WeightSwap::Step, WeightSwap::Episode] {
+        let cfg = AgentConfig {
+            obs_dim: OBS,
+            ..AgentConfig::default()
+        };
+        let blobs: Vec<Vec<f32>> = (1..=7).map(|v| blob(&cfg, 20 + v, v)).collect();
+        let mut a = Actor::new(cfg, false, 11).unwrap();
+        // The actor's outbox is preallocated by its loop the same way.
+        let mut out: VecDeque<TransitionMsg> = VecDeque::with_capacity(8192);
+        let mut warm = 0;
+        // The first version brings the fitted normalisation (a new policy, once).
+        a.offer_weights(&blobs[0], swap).unwrap();
+        for ep in 0..2 {
+            warm += episode(&mut a, ep, 20, &mut out);
+        }
+        assert!(warm > 0);
+        let before = counting::so_far();
+        let mut steps = 0;
+        for ep in 2..8 {
+            // A newer version between episodes: copied in place at once (`Step`), or into
+            // the staging buffer and in place at the next episode's first frame.
+            a.offer_weights(&blobs[ep as usize - 1], swap).unwrap();
+            steps += episode(&mut a, ep, 20, &mut out);
+        }
+        let n = counting::so_far() - before;
+        assert_eq!(
+            n, 0,
+            "{swap:?}: {n} allocations in {steps} steps and 6 weight swaps"
+        );
+        // The steps did what they do: transitions came out, interventions among them, and
+        // every version was taken.
+        assert!(out.len() >= 6 * 19, "{} transitions", out.len());
+        let iv = out
+            .iter()
+            .filter(|t| t.flags & agents::flags::INTERVENTION != 0)
+            .count();
+        assert!(iv >= 6 * 4, "{iv} intervention transitions");
+        assert_eq!(a.weights_version(), 7, "{swap:?}");
+        assert_eq!(a.weight_swaps, 7, "{swap:?}");
     }
-    assert!(warm > 0);
-    let before = ALLOCS.with(|c| c.get());
-    let mut steps = 0;
-    for ep in 2..8 {
-        // A newer version between episodes, swapped in place.
-        a.offer_weights(&blobs[ep as usize - 1], WeightSwap::Step)
-            .unwrap();
-        steps += episode(&mut a, ep, 20, &mut out);
-    }
-    let n = ALLOCS.with(|c| c.get()) - before;
-    assert_eq!(n, 0, "{n} allocations in {steps} steps and 6 weight swaps");
-    // The steps did what they do: transitions came out, interventions among them, and
-    // every version was taken.
-    assert!(out.len() >= 6 * 19, "{} transitions", out.len());
-    let iv = out
-        .iter()
-        .filter(|t| t.flags & agents::flags::INTERVENTION != 0)
-        .count();
-    assert!(iv >= 6 * 4, "{iv} intervention transitions");
-    assert_eq!(a.weights_version(), 7);
-    assert_eq!(a.weight_swaps, 7);
 }

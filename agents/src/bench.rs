@@ -166,14 +166,16 @@ pub fn run_learner_bench(opts: &BenchOptions, run_dir: &Path) -> Result<BenchRep
     let mut policy = agent.policy()?;
     let mut obs = vec![0.0f32; cfg.obs_dim];
     normal_fill(&mut rng, &mut obs);
+    // The actor's call: the action written in place.
+    let mut action = vec![0.0f32; cfg.act_dim];
     let mut dec = Vec::with_capacity(opts.decisions);
     let mut dec_cpu = Vec::with_capacity(opts.decisions);
     for _ in 0..opts.decisions {
         let (t, c) = (Instant::now(), thread_cpu_seconds());
-        let d = policy.act(&obs, Mode::Explore)?;
+        let g = policy.act_into(&obs, Mode::Explore, &mut action)?;
         dec.push(t.elapsed().as_secs_f64());
         dec_cpu.push(thread_cpu_seconds() - c);
-        std::hint::black_box(d);
+        std::hint::black_box((g, &action));
     }
     let skip = opts.decision_warmup.min(dec.len() - 1);
     let mut evict = vec![0u8; EVICT_BYTES];
@@ -185,9 +187,9 @@ pub fn run_learner_bench(opts: &BenchOptions, run_dir: &Path) -> Result<BenchRep
         }
         std::hint::black_box(&mut evict);
         let t = Instant::now();
-        let d = policy.act(&obs, Mode::Explore)?;
+        let g = policy.act_into(&obs, Mode::Explore, &mut action)?;
         cold.push(t.elapsed().as_secs_f64());
-        std::hint::black_box(d);
+        std::hint::black_box((g, &action));
     }
     let cold_skip = (skip / 4).min(cold.len().saturating_sub(1));
     let (cold_med, cold_p99) = percentiles(cold[cold_skip..].to_vec());

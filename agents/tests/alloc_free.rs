@@ -2,56 +2,11 @@
 //! precision) and a weight swap, counted by a global allocator. An allocation on the
 //! actor's path costs a few hundred ns now and then, and a page fault when the heap grows.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-
 use agents::nn::Precision;
-use agents::{Agent, AgentConfig, Method, Mode};
+use agents::{Agent, AgentConfig, Method, Mode, Policy, PolicyWeights};
 
-struct Counting;
-
-thread_local! {
-    // Const-initialised, no destructor: usable from inside the allocator.
-    static ALLOCS: Cell<u64> = const { Cell::new(0) };
-}
-
-fn count() {
-    let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
-}
-
-// SAFETY: every call is forwarded to the system allocator unchanged; only a thread-local
-// counter is bumped on the way.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        count();
-        // SAFETY: the caller's contract is passed on as it is.
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn alloc_zeroed(&self, l: Layout) -> *mut u8 {
-        count();
-        // SAFETY: as above.
-        unsafe { System.alloc_zeroed(l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        count();
-        // SAFETY: as above.
-        unsafe { System.realloc(p, l, n) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        // SAFETY: as above.
-        unsafe { System.dealloc(p, l) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
-
-/// Allocations this thread made while running `f`.
-fn allocations(f: impl FnOnce()) -> u64 {
-    let before = ALLOCS.with(|c| c.get());
-    f();
-    ALLOCS.with(|c| c.get()) - before
-}
+#[path = "../../shm-schema/tests/common/counting.rs"]
+mod counting;
 
 fn config(method: Method, precision: Precision) -> AgentConfig {
     AgentConfig {
@@ -75,6 +30,7 @@ fn observation(i: usize) -> Vec<f32> {
 
 #[test]
 fn decisions_allocate_nothing_for_every_method_and_precision() {
+    counting::check();
     let cases = [
         (Method::Gains, Precision::Int8),
         (Method::Gains, Precision::Bf16),
@@ -94,7 +50,7 @@ fn decisions_allocate_nothing_for_every_method_and_precision() {
             policy.act_into(o, Mode::Explore, &mut action).unwrap();
             policy.act_into(o, Mode::Eval, &mut action).unwrap();
         }
-        let n = allocations(|| {
+        let n = counting::during(|| {
             for (i, o) in obs.iter().enumerate() {
                 if i % 16 == 0 {
                     policy.new_episode();
@@ -119,25 +75,35 @@ fn decisions_allocate_nothing_for_every_method_and_precision() {
 }
 
 #[test]
-fn a_weight_swap_allocates_nothing() {
-    for precision in [Precision::Int8, Precision::Bf16, Precision::F32] {
-        let mut agent = Agent::new(&config(Method::Gains, precision)).unwrap();
-        let mut policy = agent.policy().unwrap();
+fn a_weight_swap_allocates_nothing_and_explores_as_a_fresh_policy() {
+    counting::check();
+    let cases = [
+        (Method::Gains, Precision::Int8),
+        (Method::Gains, Precision::Bf16),
+        (Method::Gains, Precision::F32),
+        // IBRL's blob carries a fourth network (the BC policy).
+        (Method::Ibrl, Precision::Int8),
+    ];
+    for (method, precision) in cases {
+        let cfg = config(method, precision);
+        let agent = Agent::new(&cfg).unwrap();
+        let mut policy = Policy::new(&cfg, agent.weights().unwrap(), 7).unwrap();
         let first = agent.weights().unwrap().to_flat();
         // Other weights of the same shapes: a fresh agent with another seed.
-        agent = Agent::new(&AgentConfig {
+        let other = Agent::new(&AgentConfig {
             seed: 99,
-            ..config(Method::Gains, precision)
+            ..cfg.clone()
         })
         .unwrap();
-        let second = agent.weights().unwrap().to_flat();
+        let second = other.weights().unwrap().to_flat();
         assert_ne!(first, second);
         let obs = observation(3);
         let mut action = vec![0.0f32; 6];
+        // Eval decisions draw nothing from the RNG: the exploring one below is the first.
         policy.load_flat(&second).unwrap();
-        policy.act_into(&obs, Mode::Explore, &mut action).unwrap();
+        policy.act_into(&obs, Mode::Eval, &mut action).unwrap();
         let mut outs = Vec::with_capacity(8);
-        let n = allocations(|| {
+        let n = counting::during(|| {
             for blob in [&first, &second, &first, &second] {
                 policy.load_flat(blob).unwrap();
                 policy.act_into(&obs, Mode::Eval, &mut action).unwrap();
@@ -146,19 +112,24 @@ fn a_weight_swap_allocates_nothing() {
                 outs.push(copy);
             }
         });
-        assert_eq!(n, 0, "{precision:?}: {n} allocations in 4 swaps");
+        assert_eq!(
+            n, 0,
+            "{method:?} / {precision:?}: {n} allocations in 4 swaps"
+        );
         // The swaps took effect: the two versions act differently, each the same each time.
         assert_ne!(outs[0], outs[1]);
         assert_eq!(outs[0], outs[2]);
         assert_eq!(outs[1], outs[3]);
+        // Exploring after the swaps (reduced-precision copies repacked in place) decides as
+        // a policy built from those weights.
+        let mut fresh =
+            Policy::new(&cfg, PolicyWeights::from_flat(&cfg, &second).unwrap(), 7).unwrap();
+        for i in 0..8 {
+            let o = observation(10 + i);
+            let mut want = vec![0.0f32; 6];
+            let g_want = fresh.act_into(&o, Mode::Explore, &mut want).unwrap();
+            let g = policy.act_into(&o, Mode::Explore, &mut action).unwrap();
+            assert_eq!((g, &action), (g_want, &want), "{method:?} / {precision:?}");
+        }
     }
-}
-
-#[test]
-fn the_counter_sees_an_allocation() {
-    // The instrument itself: a Vec of one element is one allocation.
-    let n = allocations(|| {
-        std::hint::black_box(vec![1u8]);
-    });
-    assert_eq!(n, 1);
 }

@@ -1,53 +1,16 @@
 //! The simulation host's per-step work allocates nothing once warm: applying a vetted
 //! command (real MuJoCo physics, 50 substeps), disturbances, building the frame, resets.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-
 use shm_schema::{Command, EpisodeEnd, MAX_ACT, Reason, Source, Verdict, frame};
 use simhost::process::Plant;
 use simhost::{EnvConfig, TaskId};
 
-struct Counting;
-
-thread_local! {
-    // Const-initialised, no destructor: usable from inside the allocator.
-    static ALLOCS: Cell<u64> = const { Cell::new(0) };
-}
-
-fn count() {
-    let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
-}
-
-// SAFETY: every call is forwarded to the system allocator unchanged; only a thread-local
-// counter is bumped on the way.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        count();
-        // SAFETY: the caller's contract is passed on as it is.
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn alloc_zeroed(&self, l: Layout) -> *mut u8 {
-        count();
-        // SAFETY: as above.
-        unsafe { System.alloc_zeroed(l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        count();
-        // SAFETY: as above.
-        unsafe { System.realloc(p, l, n) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        // SAFETY: as above.
-        unsafe { System.dealloc(p, l) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
+#[path = "../../shm-schema/tests/common/counting.rs"]
+mod counting;
 
 #[test]
 fn plant_steps_allocate_nothing_once_warm() {
+    counting::check();
     for task in [
         TaskId::PickCube,
         TaskId::OpenCabinet,
@@ -87,9 +50,9 @@ fn plant_steps_allocate_nothing_once_warm() {
         let mut allocs = 0;
         for i in 0..90 {
             p.env.expert_action(&mut expert);
-            let before = ALLOCS.with(|c| c.get());
+            let before = counting::so_far();
             step(&mut p, i, &expert, &mut command);
-            allocs += ALLOCS.with(|c| c.get()) - before;
+            allocs += counting::so_far() - before;
         }
         assert_eq!(allocs, 0, "{task}: {allocs} allocations in 90 plant steps");
         // The physics ran and episodes turned over.

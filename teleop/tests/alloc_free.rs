@@ -1,55 +1,18 @@
 //! Teleop's per-frame work allocates nothing once warm: a simulated inconsistent operator
 //! watching real Pick-Cube frames, taking over and handing back, its presses logged.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-
 use shm_schema::{Command, EpisodeEnd, MAX_ACT, Reason, Source, Verdict, frame};
 use simhost::process::Plant;
 use simhost::{EnvConfig, TaskId};
 use teleop::operator::{Preset, SimOperator};
 use teleop::{OperatorLog, Teleop};
 
-struct Counting;
-
-thread_local! {
-    // Const-initialised, no destructor: usable from inside the allocator.
-    static ALLOCS: Cell<u64> = const { Cell::new(0) };
-}
-
-fn count() {
-    let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
-}
-
-// SAFETY: every call is forwarded to the system allocator unchanged; only a thread-local
-// counter is bumped on the way.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        count();
-        // SAFETY: the caller's contract is passed on as it is.
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn alloc_zeroed(&self, l: Layout) -> *mut u8 {
-        count();
-        // SAFETY: as above.
-        unsafe { System.alloc_zeroed(l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        count();
-        // SAFETY: as above.
-        unsafe { System.realloc(p, l, n) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        // SAFETY: as above.
-        unsafe { System.dealloc(p, l) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
+#[path = "../../shm-schema/tests/common/counting.rs"]
+mod counting;
 
 #[test]
 fn operator_frames_allocate_nothing_once_warm() {
+    counting::check();
     let dir = std::env::temp_dir().join(format!("teleop-alloc-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let mut plant = Plant::new(EnvConfig::new(TaskId::PickCube, 4), 1).unwrap();
@@ -62,10 +25,10 @@ fn operator_frames_allocate_nothing_once_warm() {
     let mut c = Command::zeroed();
     let (mut allocs, mut measured, mut active_steps) = (0u64, 0u32, 0u32);
     for i in 0..1200u32 {
-        let before = ALLOCS.with(|c| c.get());
+        let before = counting::so_far();
         let msg = *teleop.on_frame(&plant.frame);
         if i >= 100 {
-            allocs += ALLOCS.with(|c| c.get()) - before;
+            allocs += counting::so_far() - before;
             measured += 1;
             active_steps += msg.active;
         }

@@ -1,50 +1,12 @@
 //! The watchdog's judge allocates nothing per step: frames, the operator's messages,
 //! actions to vet (valid, NaN, a refused segment), violations and episode ends.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-
 use shm_schema::config::{Mode, WatchdogSection};
 use shm_schema::{ActionMsg, Frame, Intervention, Source, StepId, Verdict, frame};
 use watchdog::Judge;
 
-struct Counting;
-
-thread_local! {
-    // Const-initialised, no destructor: usable from inside the allocator.
-    static ALLOCS: Cell<u64> = const { Cell::new(0) };
-}
-
-fn count() {
-    let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
-}
-
-// SAFETY: every call is forwarded to the system allocator unchanged; only a thread-local
-// counter is bumped on the way.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        count();
-        // SAFETY: the caller's contract is passed on as it is.
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn alloc_zeroed(&self, l: Layout) -> *mut u8 {
-        count();
-        // SAFETY: as above.
-        unsafe { System.alloc_zeroed(l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        count();
-        // SAFETY: as above.
-        unsafe { System.realloc(p, l, n) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        // SAFETY: as above.
-        unsafe { System.dealloc(p, l) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
+#[path = "../../shm-schema/tests/common/counting.rs"]
+mod counting;
 
 const SPEC: &simhost::TaskSpec = &simhost::tasks::pick_cube::SPEC;
 
@@ -114,17 +76,61 @@ fn episode(j: &mut Judge, ep: u64, len: u32, now: &mut u64, counts: &mut [u32; 3
 
 #[test]
 fn judging_allocates_nothing_once_warm() {
+    counting::check();
     let mut j = Judge::new(SPEC, &WatchdogSection::default(), Mode::Lockstep);
     let (mut now, mut counts) = (1u64, [0u32; 3]);
     episode(&mut j, 0, 20, &mut now, &mut counts);
-    let before = ALLOCS.with(|c| c.get());
+    let before = counting::so_far();
     let mut warm = [0u32; 3];
     for ep in 1..6 {
         episode(&mut j, ep, 20, &mut now, &mut warm);
     }
-    let n = ALLOCS.with(|c| c.get()) - before;
+    let n = counting::so_far() - before;
     assert_eq!(n, 0, "{n} allocations in 100 judged steps");
     // It judged: a hold for each NaN, a termination at each workspace exit, the rest applied.
     assert_eq!(warm, [90, 5, 5], "apply / hold / terminate");
     assert!(j.stats().vetoes >= 5 && j.stats().segments_refused >= 5);
+}
+
+#[test]
+fn real_time_holds_allocate_nothing() {
+    counting::check();
+    let mut j = Judge::new(SPEC, &WatchdogSection::default(), Mode::Realtime);
+    let (mut now, mut holds, mut applied) = (1u64, 0u32, 0u32);
+    let run = |j: &mut Judge, ep: u64, now: &mut u64, holds: &mut u32, applied: &mut u32| {
+        for step in 0..20u32 {
+            *now += 100_000_000;
+            let first = if step == 0 { frame::FIRST } else { 0 };
+            let f = frame_at(ep, step, first, [0.5, 0.0, 0.2]);
+            j.on_frame(&f, *now);
+            if step % 4 == 3 {
+                // The actor misses this step: the deadline passes and the plant holds.
+                assert!(j.poll(*now + 1_000).is_none(), "not before the deadline");
+                let c = j.poll(*now + 90_000_000).expect("a hold at the deadline");
+                assert_eq!(Verdict::from_u32(c.verdict), Some(Verdict::Hold));
+                *holds += 1;
+            } else {
+                let mut a = ActionMsg::zeroed();
+                a.id = f.id;
+                a.dim = 7;
+                a.source = Source::Policy as u32;
+                a.policy[..7].copy_from_slice(&[0.1, 0.2, 0.3, 0.0, 0.0, 0.0, 1.0]);
+                let c = j.on_action(&a, *now + 1_000_000).unwrap();
+                *applied += u32::from(Verdict::from_u32(c.verdict) == Some(Verdict::Apply));
+            }
+            j.drain_events(|e| {
+                std::hint::black_box(e);
+            });
+        }
+    };
+    let (mut h0, mut a0) = (0, 0);
+    run(&mut j, 0, &mut now, &mut h0, &mut a0);
+    let before = counting::so_far();
+    for ep in 1..6 {
+        run(&mut j, ep, &mut now, &mut holds, &mut applied);
+    }
+    let n = counting::so_far() - before;
+    assert_eq!(n, 0, "{n} allocations in 100 real-time steps");
+    assert_eq!((holds, applied), (25, 75));
+    assert!(!j.latched(), "single misses do not latch an e-stop");
 }

@@ -358,7 +358,6 @@ impl Task for ArrangeBoxes {
         for (i, p) in pos.iter().enumerate() {
             // A cube looks the same every quarter turn: +-45 degrees covers all yaws.
             let yaw = rng.random_range(-quarter..quarter);
-            // Names are fixed by SCENE, so this cannot fail.
             sim.set_free_joint_at(
                 self.box_qpos[i],
                 p.extend(HALF),
