@@ -1300,11 +1300,43 @@ impl Policy {
                 w.actor.dims.out / 2
             )));
         }
+        // Every network the decisions run must fit the buffers sized from `cfg` below.
+        let fits = |n: &MlpWeights, inp: usize, out: usize, what: &str| {
+            if n.dims.inp == inp && n.dims.out == out {
+                Ok(())
+            } else {
+                Err(Error::Config(format!(
+                    "policy weights: {what} maps {} -> {}, the config needs {inp} -> {out}",
+                    n.dims.inp, n.dims.out
+                )))
+            }
+        };
+        for c in &w.critics {
+            fits(c, o + a, cfg.atoms(), "a critic")?;
+        }
+        match (&w.grip, cfg.gripper_actions) {
+            (Some(g), n) => fits(g, o, n, "the discrete critic")?,
+            (None, 0) => {}
+            (None, _) => return Err(Error::Config("policy weights: no discrete critic".into())),
+        }
+        if let Some(b) = &w.bc {
+            fits(b, o, a, "the BC policy")?;
+        }
         let selection = match cfg.method {
             Method::Gains if cfg.ablation.pessimistic_exploration => Selection::Pessimistic,
             Method::Ibrl => Selection::Ibrl,
             _ => Selection::Single,
         };
+        if selection != Selection::Single && w.critics.is_empty() {
+            return Err(Error::Config(
+                "policy weights: no critic to score with".into(),
+            ));
+        }
+        if selection == Selection::Ibrl && w.bc.is_none() {
+            return Err(Error::Config(
+                "policy weights: IBRL without its BC policy".into(),
+            ));
+        }
         let n = match selection {
             Selection::Pessimistic => cfg.candidates,
             Selection::Ibrl => 2,

@@ -298,6 +298,44 @@ fn pessimistic_score_prefers_the_better_lower_tail() {
 }
 
 #[test]
+fn a_policy_refuses_weights_that_do_not_fit_its_config() {
+    use crate::Policy;
+    let cfg = small(Method::Gains);
+    let good = Agent::new(&cfg).unwrap().weights().unwrap();
+    assert!(Policy::new(&cfg, good.clone(), 1).is_ok());
+    let refused = |w: crate::PolicyWeights, c: &AgentConfig, what: &str| match Policy::new(c, w, 1)
+    {
+        Err(Error::Config(m)) => assert!(m.contains(what), "{what}: {m}"),
+        other => panic!("{what}: {other:?}"),
+    };
+    // Critics of scalar atoms for a quantile config, and the other way round.
+    let scalar = Agent::new(&small(Method::HilSerl))
+        .unwrap()
+        .weights()
+        .unwrap();
+    refused(scalar.clone(), &cfg, "a critic");
+    let mut grip = good.clone();
+    grip.grip = None;
+    refused(grip, &cfg, "no discrete critic");
+    let three = AgentConfig {
+        gripper_actions: 3,
+        ..cfg.clone()
+    };
+    refused(good.clone(), &three, "the discrete critic");
+    let mut none = good.clone();
+    none.critics.clear();
+    refused(none, &cfg, "no critic");
+    // IBRL needs its BC policy to propose the second action.
+    let ibrl = small(Method::Ibrl);
+    let mut w = Agent::new(&ibrl).unwrap().weights().unwrap();
+    assert!(Policy::new(&ibrl, w.clone(), 1).is_ok());
+    w.bc = None;
+    refused(w, &ibrl, "BC");
+    // The baselines' scalar critics fit their own config.
+    assert!(Policy::new(&small(Method::HilSerl), scalar, 1).is_ok());
+}
+
+#[test]
 fn decisions_have_the_right_shape_and_eval_is_deterministic() {
     for method in [Method::Gains, Method::HilSerl, Method::Ibrl, Method::Sirius] {
         let cfg = small(method);
