@@ -54,17 +54,12 @@ impl PackedI8 {
         let (kq, panels) = (k.div_ceil(4), n.div_ceil(PANEL));
         self.k = k;
         self.n = n;
-        if !w[..k * n].iter().all(|x| x.is_finite()) {
-            self.w.clear();
-            return;
-        }
         self.scale.clear();
         self.scale.resize(n, 0.0);
-        for row in w[..k * n].chunks_exact(n) {
-            for (m, &x) in self.scale.iter_mut().zip(row) {
-                // Not f32::max: its NaN rule keeps this loop scalar (all finite, checked).
-                *m = if x.abs() > *m { x.abs() } else { *m };
-            }
+        let finite = column_max_abs(&w[..k * n], n, &mut self.scale, vector);
+        if !finite {
+            self.w.clear();
+            return;
         }
         let mut inv = std::mem::take(&mut self.inv);
         inv.clear();
@@ -96,6 +91,27 @@ impl PackedI8 {
         }
         self.inv = inv;
     }
+}
+
+/// `scale[j] = max_k |W_kj|` of a row-major k x n matrix (`scale` zeroed), by vectors if
+/// `vector` and the CPU has them; false if any weight is not finite.
+fn column_max_abs(w: &[f32], n: usize, scale: &mut [f32], vector: bool) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if vector && has_vnni() && n.is_multiple_of(16) {
+        // SAFETY: has_vnni() checked AVX-512F; the kernel asserts the shapes.
+        return unsafe { x86::column_max_abs(w, n, scale) };
+    }
+    let _ = vector;
+    if !w.iter().all(|x| x.is_finite()) {
+        return false;
+    }
+    for row in w.chunks_exact(n) {
+        for (m, &x) in scale.iter_mut().zip(row) {
+            // Not f32::max: its NaN rule keeps this loop scalar (all finite, checked).
+            *m = if x.abs() > *m { x.abs() } else { *m };
+        }
+    }
+    true
 }
 
 /// `c[m][n] = a[m][k] @ W` with `W` from [`PackedI8::pack`]; `codes` and `rows` are scratch
@@ -175,6 +191,27 @@ mod x86 {
 
     const ROWS: usize = 4;
     const VECS: usize = 4;
+
+    /// `scale[j] = max_k |W_kj|` of a row-major k x n matrix (n a multiple of 16), 16
+    /// columns at a time; false (scale then undefined) if any weight is not finite. The
+    /// repack at each weight swap did this element by element: ~30 us of its ~45 per layer.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn column_max_abs(w: &[f32], n: usize, scale: &mut [f32]) -> bool {
+        assert!(n.is_multiple_of(16) && scale.len() >= n && w.len().is_multiple_of(n));
+        let inf = _mm512_set1_ps(f32::INFINITY);
+        let mut finite: u16 = 0xffff;
+        for j in (0..n).step_by(16) {
+            let mut m = _mm512_setzero_ps();
+            for row in w.chunks_exact(n) {
+                let a = _mm512_abs_ps(unsafe { _mm512_loadu_ps(row.as_ptr().add(j)) });
+                // NaN and +-inf both fail |x| < inf.
+                finite &= _mm512_cmp_ps_mask::<_CMP_LT_OQ>(a, inf);
+                m = _mm512_max_ps(m, a);
+            }
+            unsafe { _mm512_storeu_ps(scale.as_mut_ptr().add(j), m) };
+        }
+        finite == 0xffff
+    }
 
     /// [`super::PackedI8::pack`] for k a multiple of 4 and n of 16: each quad of rows, 16
     /// columns at a time, rounded to nearest even, clamped to -127..=127, straight into the
@@ -411,16 +448,28 @@ mod tests {
 
     #[test]
     fn weights_that_are_not_finite_are_not_quantised() {
-        let mut w = vec![0.01f32; 64 * 64];
-        w[100] = f32::NAN;
-        let mut p = super::PackedI8::default();
-        p.pack(&w, 64, 64);
-        assert!(
-            !p.is_for(64, 64),
-            "the f32 layer must run (and carry the NaN)"
-        );
-        w[100] = 0.02;
-        p.pack(&w, 64, 64);
-        assert!(p.is_for(64, 64));
+        // By vectors (64 columns) and element by element (70), NaN and both infinities,
+        // at the first and the last weight and inside.
+        for n in [64, 70] {
+            for vector in [true, false] {
+                for (at, bad) in [
+                    (100, f32::NAN),
+                    (0, f32::INFINITY),
+                    (64 * n - 1, -f32::INFINITY),
+                ] {
+                    let mut w = vec![0.01f32; 64 * n];
+                    w[at] = bad;
+                    let mut p = super::PackedI8::default();
+                    p.pack_with(&w, 64, n, vector);
+                    assert!(
+                        !p.is_for(64, n),
+                        "{bad} at {at} (n {n}, vector {vector}): the f32 layer must run"
+                    );
+                    w[at] = 0.02;
+                    p.pack_with(&w, 64, n, vector);
+                    assert!(p.is_for(64, n));
+                }
+            }
+        }
     }
 }
