@@ -5,14 +5,15 @@
 use std::collections::VecDeque;
 
 use actor::Actor;
-use agents::{Agent, AgentConfig};
+use agents::AgentConfig;
 use shm_schema::config::WeightSwap;
 use shm_schema::{EpisodeEnd, Frame, Intervention, Reason, Source, TransitionMsg, frame};
 
+mod common;
 #[path = "../../shm-schema/tests/common/counting.rs"]
 mod counting;
 
-const OBS: usize = 29;
+use common::{OBS, blob};
 
 fn frame_at(episode: u64, step: u32, flags: u32, applied: Source) -> Frame {
     let mut f = Frame::zeroed();
@@ -74,23 +75,6 @@ fn episode(a: &mut Actor, ep: u64, len: u32, out: &mut VecDeque<TransitionMsg>) 
         decided += 1;
     }
     decided
-}
-
-/// The learner's blob (`learner::weights_blob`): its normalisation, then the weights of an
-/// agent seeded `seed` stamped with `version`.
-fn blob(cfg: &AgentConfig, seed: u64, version: u64) -> Vec<f32> {
-    let mut w = Agent::new(&AgentConfig {
-        seed,
-        ..cfg.clone()
-    })
-    .unwrap()
-    .weights()
-    .unwrap();
-    w.version = version;
-    let mut v = vec![0.05; OBS];
-    v.extend(std::iter::repeat_n(1.5, OBS));
-    v.extend(w.to_flat());
-    v
 }
 
 #[test]

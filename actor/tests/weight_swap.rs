@@ -4,11 +4,13 @@
 use std::collections::VecDeque;
 
 use actor::Actor;
-use agents::{Agent, AgentConfig};
+use agents::AgentConfig;
 use shm_schema::config::WeightSwap;
 use shm_schema::{Frame, Source, TransitionMsg, frame};
 
-const OBS: usize = 29;
+mod common;
+
+use common::OBS;
 
 fn config() -> AgentConfig {
     AgentConfig {
@@ -17,20 +19,9 @@ fn config() -> AgentConfig {
     }
 }
 
-/// The learner's blob: a fitted normalisation, then the weights of version `version`.
+/// The learner's blob of version `version` (weights of an agent seeded from it).
 fn blob(version: u64) -> Vec<f32> {
-    let mut w = Agent::new(&AgentConfig {
-        seed: 100 + version,
-        ..config()
-    })
-    .unwrap()
-    .weights()
-    .unwrap();
-    w.version = version;
-    let mut v = vec![0.05; OBS];
-    v.extend(std::iter::repeat_n(1.5, OBS));
-    v.extend(w.to_flat());
-    v
+    common::blob(&config(), 100 + version, version)
 }
 
 fn step(a: &mut Actor, episode: u64, step: u32) {
