@@ -3,38 +3,17 @@
 //!
 //! usage: cargo run --release -p agents --example bench_ops
 
-use std::time::Duration;
-
+use agents::bench::thread_cpu_seconds;
 use agents::ops;
 use candle_core::{Device, Tensor, Var};
 
-fn cpu_time() -> Duration {
-    let mut ts = libc_timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: clock_gettime writes one timespec into the pointer we pass.
-    unsafe { clock_gettime(3, &mut ts) }; // CLOCK_THREAD_CPUTIME_ID
-    Duration::new(ts.tv_sec as u64, ts.tv_nsec as u32)
-}
-
-#[repr(C)]
-struct libc_timespec {
-    tv_sec: i64,
-    tv_nsec: i64,
-}
-
-unsafe extern "C" {
-    fn clock_gettime(clk: i32, ts: *mut libc_timespec) -> i32;
-}
-
 fn time(name: &str, n: usize, mut f: impl FnMut()) {
     f();
-    let t = cpu_time();
+    let t = thread_cpu_seconds();
     for _ in 0..n {
         f();
     }
-    let per = (cpu_time() - t).as_secs_f64() / n as f64;
+    let per = (thread_cpu_seconds() - t) / n as f64;
     println!("{name:<32} {:>9.1} us", per * 1e6);
 }
 

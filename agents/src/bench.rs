@@ -109,7 +109,7 @@ fn cpu_seconds() -> f64 {
 }
 
 /// This thread's CPU time (CLOCK_THREAD_CPUTIME_ID), seconds.
-fn thread_cpu_seconds() -> f64 {
+pub fn thread_cpu_seconds() -> f64 {
     clock(3)
 }
 
