@@ -127,3 +127,35 @@ fn expert_solves_the_wide_spread_too() {
     assert!(r.success_rate >= 0.9, "{r:?}");
     assert_eq!(r.violations, 0);
 }
+
+/// Angle (rad) between the TCP's orientation and pointing straight down after `steps` full
+/// rotation commands (no translation, gripper open), and whether a violation ended it.
+fn turn_by_commands(spread: simhost::Spread, steps: usize) -> (f32, bool) {
+    let mut cfg = EnvConfig::new(TaskId::PickCube, 11);
+    cfg.spread = spread;
+    let mut e = Env::new(cfg).unwrap();
+    let q = offset(e.spec(), "q_tcp");
+    e.reset();
+    let a = [0.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0];
+    let mut violated = false;
+    for _ in 0..steps {
+        let o = e.step(&a).unwrap();
+        violated |= o.violation.is_some();
+        if o.terminated {
+            break;
+        }
+    }
+    // Down is (w, x, y, z) = (0, 1, 0, 0): the angle is 2 acos |x|.
+    let x = e.obs()[q + 1].abs().min(1.0);
+    (2.0 * x.acos(), violated)
+}
+
+#[test]
+fn standard_spread_holds_the_tcp_down_and_wide_applies_rotation_commands() {
+    // gym-hil's PandaPickCube ignores rx, ry, rz: the standard layout does too.
+    let (held, violated) = turn_by_commands(simhost::Spread::Standard, 8);
+    assert!(held < 0.05, "tilted {held} rad while rotation is held");
+    assert!(!violated);
+    let (turned, _) = turn_by_commands(simhost::Spread::Wide, 4);
+    assert!(turned > 0.3, "turned only {turned} rad");
+}

@@ -4,7 +4,8 @@
 //! Observation (29): paper state `q` (7), `qd` (7), `p_tcp` (3), `g` (1, measured finger
 //! closure, 0 open .. 1 closed), then privileged `p_cube` (3), `q_cube` (4, w x y z),
 //! `q_tcp` (4, w x y z). Action (7): `dp` (3), `dr` (3, world-frame rotation vector) in
-//! [-1, 1], gripper (1: 0 open, 1 close).
+//! [-1, 1], gripper (1: 0 open, 1 close). With the standard spread `dr` is ignored and the
+//! TCP held pointing down (gym-hil's PandaPickCube); the wide spread applies it.
 
 use glam::{DQuat, DVec3};
 use mujoco_rs::prelude::MjtObjBase;
@@ -75,6 +76,10 @@ pub struct PickCube {
     /// The cube's free joint in qpos.
     cube_qpos: usize,
     z_init: f64,
+    /// The last reset's spread: `Standard` holds the TCP pointing down and ignores the
+    /// rotation commands, as gym-hil's PandaPickCube does (its 7-dim action and 18-dim state
+    /// are the paper's table); `Wide` applies them, since a yawed cube needs a turned grasp.
+    spread: Spread,
 }
 
 impl PickCube {
@@ -83,6 +88,7 @@ impl PickCube {
             cube_body: sim.id(MjtObjBase::mjOBJ_BODY, "cube")?,
             cube_qpos: sim.joint_qpos_adr(sim.id(MjtObjBase::mjOBJ_JOINT, "cube")?),
             z_init: HALF,
+            spread: Spread::Standard,
         })
     }
 }
@@ -117,12 +123,16 @@ impl Task for PickCube {
         let pos = DVec3::new(x, y, HALF);
         sim.set_free_joint_at(self.cube_qpos, pos, DQuat::from_rotation_z(yaw));
         self.z_init = HALF;
+        self.spread = spread;
     }
 
     fn command(&self, sim: &Sim, a: &[f32]) -> PoseTarget {
         let dpos = DVec3::new(a[0] as f64, a[1] as f64, a[2] as f64);
-        let drot = DVec3::new(a[3] as f64, a[4] as f64, a[5] as f64);
-        delta_target(sim, dpos, Some(drot), a[6] as f64, &BOUNDS)
+        let drot = match self.spread {
+            Spread::Standard => None,
+            Spread::Wide => Some(DVec3::new(a[3] as f64, a[4] as f64, a[5] as f64)),
+        };
+        delta_target(sim, dpos, drot, a[6] as f64, &BOUNDS)
     }
 
     fn observe(&self, sim: &Sim, obs: &mut [f32]) {
