@@ -250,7 +250,7 @@ struct TrainArgs {
     /// Steps a random exploratory gripper action is held (the agent's `gripper_explore_hold`).
     #[arg(long)]
     grip_hold: Option<u32>,
-    /// Agent settings in TOML, applied last (repeatable), e.g. `--agent 'batch_size = 128'`.
+    /// Agent settings in TOML, applied after `--config` (repeatable), e.g. `--agent 'critics = 5'`.
     #[arg(long = "agent", value_name = "TOML")]
     agent_overrides: Vec<String>,
     /// Run directory (default runs/<task>-<method>-s<seed>).
@@ -521,6 +521,12 @@ fn resolve_config(a: &TrainArgs) -> Result<(shm_schema::config::RunConfig, PathB
     let mut agent = agent
         .with_overrides(&toml::to_string(&std::mem::take(&mut cfg.agent))?)
         .context("[agent]")?;
+    // Flags win over the file: `--agent TOML` last (it used to reach only in-process runs).
+    for o in &a.agent_overrides {
+        agent = agent
+            .with_overrides(o)
+            .with_context(|| format!("--agent {o:?}"))?;
+    }
     if let Some(e) = a.grip_epsilon {
         agent.gripper_epsilon = e;
     }
@@ -981,5 +987,37 @@ mod tests {
         assert_eq!(t["awac"]["max_weight"].as_float(), Some(100.0));
         // The task's own settings survive too (Pick-Cube's observation).
         assert_eq!(t["obs_dim"].as_integer(), Some(29));
+    }
+
+    #[test]
+    fn agent_flags_override_the_config_file_in_multi_process_runs() {
+        let dir = std::env::temp_dir().join(format!("gains-agent-flag-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("c.toml");
+        std::fs::write(
+            &file,
+            "[agent]
+critics = 3
+batch_size = 128
+",
+        )
+        .unwrap();
+        let parse = |extra: &[&str]| {
+            let mut argv = vec!["gains", "train", "--config", file.to_str().unwrap()];
+            argv.extend_from_slice(extra);
+            let Cli { cmd: Cmd::Train(a) } = Cli::try_parse_from(argv).unwrap() else {
+                panic!("not a train command");
+            };
+            resolve_config(&a)
+        };
+        let (cfg, _) = parse(&["--agent", "critics = 5", "--agent", "tau_th = 0.7"]).unwrap();
+        let t = &cfg.agent;
+        assert_eq!(t["critics"].as_integer(), Some(5));
+        assert_eq!(t["tau_th"].as_float(), Some(0.7));
+        assert_eq!(t["batch_size"].as_integer(), Some(128));
+        // An unknown key is refused with the flag named, as in the file.
+        let err = parse(&["--agent", "critic = 5"]).unwrap_err();
+        let _ = std::fs::remove_dir_all(&dir);
+        assert!(format!("{err:#}").contains("--agent"), "{err:#}");
     }
 }
