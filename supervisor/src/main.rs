@@ -438,6 +438,16 @@ fn reward_name(r: RewardArg) -> &'static str {
     }
 }
 
+/// `cfg` with each `--agent TOML` applied in order; an error names the flag.
+fn with_agent_flags(mut cfg: agents::AgentConfig, flags: &[String]) -> Result<agents::AgentConfig> {
+    for o in flags {
+        cfg = cfg
+            .with_overrides(o)
+            .with_context(|| format!("--agent {o:?}"))?;
+    }
+    Ok(cfg)
+}
+
 /// Defaults, then `--config FILE`, then flags.
 fn resolve_config(a: &TrainArgs) -> Result<(shm_schema::config::RunConfig, PathBuf)> {
     use shm_schema::config::{Mode, RunConfig};
@@ -518,15 +528,11 @@ fn resolve_config(a: &TrainArgs) -> Result<(shm_schema::config::RunConfig, PathB
     }
     // Key by key, nested tables too: `[agent.ablation] distributional = false` keeps the
     // table's other keys, so the run's config.toml lists every value the learner uses.
-    let mut agent = agent
+    let agent = agent
         .with_overrides(&toml::to_string(&std::mem::take(&mut cfg.agent))?)
         .context("[agent]")?;
-    // Flags win over the file: `--agent TOML` last (it used to reach only in-process runs).
-    for o in &a.agent_overrides {
-        agent = agent
-            .with_overrides(o)
-            .with_context(|| format!("--agent {o:?}"))?;
-    }
+    // Flags win over the file (`--agent` used to reach only in-process runs).
+    let mut agent = with_agent_flags(agent, &a.agent_overrides)?;
     if let Some(e) = a.grip_epsilon {
         agent.gripper_epsilon = e;
     }
@@ -818,17 +824,12 @@ fn train_in_process(a: TrainArgs) -> Result<()> {
         obs_norm: a.obs_norm,
         agent: {
             let base = inprocess::agent_config_for(task, method, seed)?;
-            let mut cfg = agents::AgentConfig {
+            let cfg = agents::AgentConfig {
                 gripper_epsilon: a.grip_epsilon.unwrap_or(0.1),
                 gripper_explore_hold: a.grip_hold.unwrap_or(base.gripper_explore_hold),
                 ..base
             };
-            for o in &a.agent_overrides {
-                cfg = cfg
-                    .with_overrides(o)
-                    .with_context(|| format!("--agent {o:?}"))?;
-            }
-            cfg
+            with_agent_flags(cfg, &a.agent_overrides)?
         },
         out: out.clone(),
     };
@@ -956,24 +957,36 @@ fn bench_sim(a: BenchSimArgs) -> Result<()> {
 mod tests {
     use super::*;
 
-    #[test]
-    fn a_nested_agent_table_in_the_config_file_keeps_its_other_keys() {
-        let dir = std::env::temp_dir().join(format!("gains-nested-agent-{}", std::process::id()));
+    /// `gains train --config F ARGS..` resolved, F holding `toml` (in a folder of its own,
+    /// removed again before returning).
+    fn resolve_with_file(
+        name: &str,
+        toml: &str,
+        args: &[&str],
+    ) -> Result<shm_schema::config::RunConfig> {
+        let dir = std::env::temp_dir().join(format!("gains-{name}-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let file = dir.join("c.toml");
-        std::fs::write(
-            &file,
-            "[agent]\nbatch_size = 128\n[agent.ablation]\npessimistic_exploration = false\n\
-             [agent.awac]\nbeta = 0.5\n",
-        )
-        .unwrap();
-        let Cli { cmd: Cmd::Train(a) } =
-            Cli::try_parse_from(["gains", "train", "--config", file.to_str().unwrap()]).unwrap()
-        else {
+        std::fs::write(&file, toml).unwrap();
+        let mut argv = vec!["gains", "train", "--config", file.to_str().unwrap()];
+        argv.extend_from_slice(args);
+        let Cli { cmd: Cmd::Train(a) } = Cli::try_parse_from(argv).unwrap() else {
             panic!("not a train command");
         };
-        let (cfg, _) = resolve_config(&a).unwrap();
+        let r = resolve_config(&a).map(|(cfg, _)| cfg);
         let _ = std::fs::remove_dir_all(&dir);
+        r
+    }
+
+    #[test]
+    fn a_nested_agent_table_in_the_config_file_keeps_its_other_keys() {
+        let cfg = resolve_with_file(
+            "nested-agent",
+            "[agent]\nbatch_size = 128\n[agent.ablation]\npessimistic_exploration = false\n\
+             [agent.awac]\nbeta = 0.5\n",
+            &[],
+        )
+        .unwrap();
         let t = &cfg.agent;
         assert_eq!(t["batch_size"].as_integer(), Some(128));
         assert_eq!(
@@ -991,33 +1004,15 @@ mod tests {
 
     #[test]
     fn agent_flags_override_the_config_file_in_multi_process_runs() {
-        let dir = std::env::temp_dir().join(format!("gains-agent-flag-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let file = dir.join("c.toml");
-        std::fs::write(
-            &file,
-            "[agent]
-critics = 3
-batch_size = 128
-",
-        )
-        .unwrap();
-        let parse = |extra: &[&str]| {
-            let mut argv = vec!["gains", "train", "--config", file.to_str().unwrap()];
-            argv.extend_from_slice(extra);
-            let Cli { cmd: Cmd::Train(a) } = Cli::try_parse_from(argv).unwrap() else {
-                panic!("not a train command");
-            };
-            resolve_config(&a)
-        };
-        let (cfg, _) = parse(&["--agent", "critics = 5", "--agent", "tau_th = 0.7"]).unwrap();
+        let file = "[agent]\ncritics = 3\nbatch_size = 128\n";
+        let parse = |extra: &[&str]| resolve_with_file("agent-flag", file, extra);
+        let cfg = parse(&["--agent", "critics = 5", "--agent", "tau_th = 0.7"]).unwrap();
         let t = &cfg.agent;
         assert_eq!(t["critics"].as_integer(), Some(5));
         assert_eq!(t["tau_th"].as_float(), Some(0.7));
         assert_eq!(t["batch_size"].as_integer(), Some(128));
         // An unknown key is refused with the flag named, as in the file.
         let err = parse(&["--agent", "critic = 5"]).unwrap_err();
-        let _ = std::fs::remove_dir_all(&dir);
         assert!(format!("{err:#}").contains("--agent"), "{err:#}");
     }
 }
