@@ -227,8 +227,19 @@ impl Actor {
         let t0 = self
             .time_decisions
             .then(|| (shm_schema::now_ns(), shm_schema::thread_cpu_ns()));
-        let mut a = [0.0; MAX_ACT];
+        let env_dim = f.act_dim as usize;
         let n = self.n_cont;
+        if env_dim > MAX_ACT || n + usize::from(self.has_discrete) > env_dim {
+            anyhow::bail!(
+                "the agent drives {n} continuous components{}, but the task's action has {env_dim}",
+                if self.has_discrete {
+                    " and a discrete one"
+                } else {
+                    ""
+                }
+            );
+        }
+        let mut a = [0.0; MAX_ACT];
         let gripper = self
             .policy
             .act_into(f.obs(), PolicyMode::Explore, &mut a[..n])?;
@@ -239,7 +250,7 @@ impl Actor {
                 shm_schema::thread_cpu_ns() - c,
             );
         }
-        clamp_env_action(&mut a, n, gripper);
+        clamp_env_action(&mut a, n, gripper.map(|g| (env_dim - 1, g)));
         Ok(a)
     }
 
@@ -305,7 +316,7 @@ impl Actor {
             t.next_obs[..od].copy_from_slice(f.obs());
             t.action[..self.n_cont].copy_from_slice(&f.applied[..self.n_cont]);
             let discrete = if self.has_discrete {
-                f.applied[self.n_cont]
+                f.applied[f.act_dim as usize - 1]
             } else {
                 0.0
             };
@@ -364,13 +375,15 @@ impl Actor {
 
 /// The env's action layout in place: `out[..n_cont]` holds the policy's continuous action,
 /// kept in [-1, 1]; the discrete component follows.
-fn clamp_env_action(out: &mut [f32; MAX_ACT], n_cont: usize, gripper: Option<u32>) {
+/// The agent's `n_cont` components lead the env action (the task ignores any others, left at
+/// zero); the discrete one goes at its index in the env action, the last.
+fn clamp_env_action(out: &mut [f32; MAX_ACT], n_cont: usize, gripper: Option<(usize, u32)>) {
     for o in &mut out[..n_cont] {
         // tanh output is in (-1, 1); guard the boundary against rounding.
         *o = o.clamp(-1.0, 1.0);
     }
-    if let Some(g) = gripper {
-        out[n_cont] = g as f32;
+    if let Some((i, g)) = gripper {
+        out[i] = g as f32;
     }
 }
 
@@ -729,5 +742,49 @@ mod tests {
         let t = out.pop_front().unwrap();
         assert_eq!(t.done, 1);
         assert_ne!(t.flags & flags::SUCCESS, 0);
+    }
+
+    #[test]
+    fn an_agent_driving_fewer_components_leaves_the_rest_at_zero_and_finds_the_gripper_last() {
+        // Two driven of four continuous components, then the gripper at index 4.
+        let mut a = actor();
+        let mut out = VecDeque::new();
+        let at = |step, flags, src| {
+            let mut f = frame(0, step, flags, src);
+            f.act_dim = 5;
+            f
+        };
+        for step in 0..5 {
+            let src = if step == 0 {
+                Source::None
+            } else {
+                Source::Intervention
+            };
+            let mut f = at(step, if step == 0 { frame::FIRST } else { 0 }, src);
+            // What the step before applied: the operator's, the gripper alternating.
+            f.applied[..5].copy_from_slice(&[0.25, -0.5, 0.9, 0.9, (step % 2) as f32]);
+            let m = a.on_frame(&f, None, &mut out).unwrap();
+            assert_eq!(m.dim, 5);
+            assert!(m.policy[..2].iter().all(|x| x.abs() <= 1.0));
+            assert_eq!(&m.policy[2..4], &[0.0, 0.0], "undriven components");
+            assert!([0.0, 1.0].contains(&m.policy[4]), "gripper {}", m.policy[4]);
+        }
+        let t = out.pop_front().unwrap();
+        assert_eq!(t.act_dim, 2);
+        assert_eq!(
+            &t.action[..3],
+            &[0.25, -0.5, 0.0],
+            "only the driven components"
+        );
+        assert_eq!(t.gripper, 1, "from the env action's last component");
+        assert_eq!(out.pop_front().unwrap().gripper, 0);
+        assert_ne!(out.pop_front().unwrap().flags & flags::GRIPPER_CHANGED, 0);
+
+        // A task whose action cannot hold the agent's is refused with both sizes.
+        let mut b = actor();
+        let mut f = frame(0, 0, frame::FIRST, Source::None);
+        f.act_dim = 2;
+        let e = b.on_frame(&f, None, &mut out).unwrap_err().to_string();
+        assert!(e.contains("2 continuous") && e.contains("has 2"), "{e}");
     }
 }

@@ -92,11 +92,22 @@ pub const fn privileged(name: &'static str, dim: usize) -> ObsField {
 pub struct ActionSpec {
     pub continuous: &'static [&'static str],
     pub discrete: Option<&'static str>,
+    /// Trailing continuous components that the standard spread ignores (Pick-Cube's rotation,
+    /// held as gym-hil does). An agent need not learn over inputs that change nothing.
+    pub ignored_standard: usize,
 }
 
 impl ActionSpec {
     pub fn dim(&self) -> usize {
         self.continuous.len() + usize::from(self.discrete.is_some())
+    }
+
+    /// Leading continuous components the task applies under `spread`; the others are ignored.
+    pub fn driven(&self, spread: Spread) -> usize {
+        match spread {
+            Spread::Standard => self.continuous.len() - self.ignored_standard,
+            Spread::Wide => self.continuous.len(),
+        }
     }
 }
 

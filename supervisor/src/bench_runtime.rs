@@ -92,7 +92,8 @@ pub fn bench_config(o: &BenchOptions) -> Result<RunConfig> {
     if let Some(p) = o.placement {
         cfg.supervisor.cpu_placement = p;
     }
-    let agent = crate::inprocess::agent_config_for(o.task, agents::Method::Gains, o.seed)?;
+    let spread = simhost::process::parse_spread(&cfg.run.spread)?;
+    let agent = crate::inprocess::agent_config_for(o.task, spread, agents::Method::Gains, o.seed)?;
     cfg.agent = toml::from_str(&agent.to_toml_string()?)?;
     fresh_prefix(&mut cfg)?;
     Ok(cfg)

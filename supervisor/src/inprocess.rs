@@ -139,15 +139,21 @@ pub struct TrainReport {
     pub curve: Vec<EvalPoint>,
 }
 
-/// Sizes the agent for the task: observation, continuous action, discrete component.
-pub fn agent_config_for(task: TaskId, method: Method, seed: u64) -> Result<AgentConfig> {
+/// Sizes the agent for the task: observation, the continuous components `spread` applies
+/// (the leading ones; the env gets zeros for the rest), discrete component.
+pub fn agent_config_for(
+    task: TaskId,
+    spread: Spread,
+    method: Method,
+    seed: u64,
+) -> Result<AgentConfig> {
     let env = Env::new(EnvConfig::new(task, 0)).context("building the task")?;
     let spec = env.spec();
     let mut cfg = AgentConfig {
         method,
         seed,
         obs_dim: spec.obs_dim(),
-        act_dim: spec.action.continuous.len(),
+        act_dim: spec.action.driven(spread),
         gripper_actions: if spec.action.discrete.is_some() { 2 } else { 0 },
         ..AgentConfig::default()
     };
@@ -164,14 +170,16 @@ pub fn agent_config_for(task: TaskId, method: Method, seed: u64) -> Result<Agent
     Ok(cfg)
 }
 
+/// The agent drives the leading continuous components (see [`agent_config_for`]): the rest
+/// get zeros, the discrete component is the env action's last.
 fn to_env_action(d: &agents::Decision, out: &mut [f32]) {
-    let n = d.action.len();
-    for (o, a) in out[..n].iter_mut().zip(&d.action) {
+    out.fill(0.0);
+    for (o, a) in out.iter_mut().zip(&d.action) {
         // The tanh-squashed policy is in (-1, 1); guard the boundary against rounding.
         *o = a.clamp(-1.0, 1.0);
     }
-    if out.len() > n {
-        out[n] = d.gripper.unwrap_or(0) as f32;
+    if let (Some(g), Some(last)) = (d.gripper, out.last_mut()) {
+        *last = g as f32;
     }
 }
 
@@ -386,6 +394,13 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
     let mut env = Env::new(env_cfg)?;
     let spec = *env.spec();
     let n_cont = spec.action.continuous.len();
+    // The agent's continuous components: the leading ones of the task's.
+    let driven = opt.agent.act_dim;
+    anyhow::ensure!(
+        driven <= n_cont,
+        "[agent] act_dim = {driven}, but {} has {n_cont} continuous action components",
+        opt.task.name()
+    );
     let mut agent = Agent::new(&opt.agent)?;
     let buf_dir = opt.out.join("buffers");
     // A fresh run: stale buffers from an earlier run in the same folder would mix in.
@@ -410,7 +425,7 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
     // One transition held back, its buffers reused step to step.
     let mut pending = Pending {
         obs: vec![0.0; spec.obs_dim()],
-        action: vec![0.0; n_cont],
+        action: vec![0.0; driven],
         gripper: 0,
         reward: 0.0,
         done: false,
@@ -510,7 +525,7 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                 _ => o.reward,
             };
             pending.obs.copy_from_slice(&obs);
-            pending.action.copy_from_slice(&action[..n_cont]);
+            pending.action.copy_from_slice(&action[..driven]);
             pending.gripper = discrete as u32;
             pending.reward = task_reward;
             // Dense rewards pay every step the cube stays lifted: ending the return at a

@@ -515,11 +515,11 @@ fn resolve_config(a: &TrainArgs) -> Result<(shm_schema::config::RunConfig, PathB
     let task: TaskId = cfg.run.task.parse().map_err(anyhow::Error::msg)?;
     let method = parse_method(&cfg.run.method).map_err(anyhow::Error::msg)?;
     simhost::process::parse_reward(&cfg.run.reward)?;
-    simhost::process::parse_spread(&cfg.run.spread)?;
+    let spread = simhost::process::parse_spread(&cfg.run.spread)?;
     teleop::check_config(&cfg)?;
     launch::placement(&cfg, &launch::allowed_cpus()?)?;
     // The agent for this task, then whatever the config file set in [agent].
-    let mut agent = inprocess::agent_config_for(task, method, cfg.run.seed)?;
+    let mut agent = inprocess::agent_config_for(task, spread, method, cfg.run.seed)?;
     if cfg.teleop.operator != "none" {
         // With an operator the expert shows the gripper (HIL-SERL explores it only through
         // interventions). Random flips break the policy's own grasps: Pick-Cube with the
@@ -803,13 +803,14 @@ fn train_in_process(a: TrainArgs) -> Result<()> {
             o.name()
         );
     }
+    let spread = a.spread.unwrap_or_default();
     let opt = inprocess::TrainOptions {
         task,
         method,
         seed,
         steps: a.steps.unwrap_or(20_000),
         reward: reward_mode(a.reward.unwrap_or(RewardArg::Sparse)),
-        spread: a.spread.unwrap_or_default(),
+        spread,
         intervention: (a.operator.unwrap_or(OperatorArg::Rule) == OperatorArg::Rule).then_some(
             inprocess::InterventionRule {
                 patience: a.patience.unwrap_or(5),
@@ -823,7 +824,7 @@ fn train_in_process(a: TrainArgs) -> Result<()> {
         sync_every: a.sync_every.max(1),
         obs_norm: a.obs_norm,
         agent: {
-            let base = inprocess::agent_config_for(task, method, seed)?;
+            let base = inprocess::agent_config_for(task, spread, method, seed)?;
             let cfg = agents::AgentConfig {
                 gripper_epsilon: a.grip_epsilon.unwrap_or(0.1),
                 gripper_explore_hold: a.grip_hold.unwrap_or(base.gripper_explore_hold),
@@ -1014,5 +1015,17 @@ mod tests {
         // An unknown key is refused with the flag named, as in the file.
         let err = parse(&["--agent", "critic = 5"]).unwrap_err();
         assert!(format!("{err:#}").contains("--agent"), "{err:#}");
+    }
+
+    #[test]
+    fn the_agent_drives_only_the_action_components_the_task_applies() {
+        let act_dim = |args: &[&str]| {
+            let cfg = resolve_with_file("act-dim", "", args).unwrap();
+            cfg.agent["act_dim"].as_integer()
+        };
+        // Pick-Cube's standard layout holds the rotation: translation alone.
+        assert_eq!(act_dim(&[]), Some(3));
+        assert_eq!(act_dim(&["--spread", "wide"]), Some(6));
+        assert_eq!(act_dim(&["--task", "open-cabinet"]), Some(6));
     }
 }

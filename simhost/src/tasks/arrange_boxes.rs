@@ -104,6 +104,7 @@ pub const SPEC: TaskSpec = TaskSpec {
     action: ActionSpec {
         continuous: &["dx", "dy", "dz"],
         discrete: None,
+        ignored_standard: 0,
     },
     safety: SafetyLimits {
         workspace: Workspace {

@@ -105,6 +105,7 @@ pub const SPEC: TaskSpec = TaskSpec {
     action: ActionSpec {
         continuous: &["dx", "dy", "dz", "drx", "dry", "drz"],
         discrete: Some("gripper"),
+        ignored_standard: 0,
     },
     safety: SafetyLimits {
         workspace: Workspace {

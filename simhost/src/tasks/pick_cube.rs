@@ -49,6 +49,7 @@ pub const SPEC: TaskSpec = TaskSpec {
     action: ActionSpec {
         continuous: &["dx", "dy", "dz", "drx", "dry", "drz"],
         discrete: Some("gripper"),
+        ignored_standard: 3,
     },
     safety: SafetyLimits {
         workspace: Workspace {

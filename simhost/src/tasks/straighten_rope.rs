@@ -159,6 +159,7 @@ pub const SPEC: TaskSpec = TaskSpec {
     action: ActionSpec {
         continuous: &["dx", "dy"],
         discrete: Some("z"),
+        ignored_standard: 0,
     },
     safety: SafetyLimits {
         workspace: Workspace {
