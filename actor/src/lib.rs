@@ -374,9 +374,8 @@ impl Actor {
 }
 
 /// The env's action layout in place: `out[..n_cont]` holds the policy's continuous action,
-/// kept in [-1, 1]; the discrete component follows.
-/// The agent's `n_cont` components lead the env action (the task ignores any others, left at
-/// zero); the discrete one goes at its index in the env action, the last.
+/// kept in [-1, 1] (the task ignores any further continuous ones, left at zero); the
+/// discrete component goes at its index, the env action's last.
 fn clamp_env_action(out: &mut [f32; MAX_ACT], n_cont: usize, gripper: Option<(usize, u32)>) {
     for o in &mut out[..n_cont] {
         // tanh output is in (-1, 1); guard the boundary against rounding.

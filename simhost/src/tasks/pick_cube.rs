@@ -129,10 +129,9 @@ impl Task for PickCube {
 
     fn command(&self, sim: &Sim, a: &[f32]) -> PoseTarget {
         let dpos = DVec3::new(a[0] as f64, a[1] as f64, a[2] as f64);
-        let drot = match self.spread {
-            Spread::Standard => None,
-            Spread::Wide => Some(DVec3::new(a[3] as f64, a[4] as f64, a[5] as f64)),
-        };
+        // The spec says which components this spread applies (and sizes the agent by it).
+        let drot = (SPEC.action.driven(self.spread) == SPEC.action.continuous.len())
+            .then(|| DVec3::new(a[3] as f64, a[4] as f64, a[5] as f64));
         delta_target(sim, dpos, drot, a[6] as f64, &BOUNDS)
     }
 
