@@ -91,6 +91,8 @@ pub struct Sim {
     pinch_site: usize,
     geom_owner: Vec<GeomOwner>,
     gains: OscGains,
+    /// Joint configuration of `reset_home` and of the controller's null-space pull.
+    home: [f64; 7],
     nv: usize,
     jacp: Vec<f64>,
     jacr: Vec<f64>,
@@ -182,6 +184,7 @@ impl Sim {
             pinch_site,
             geom_owner,
             gains: OscGains::default(),
+            home: PANDA_HOME,
             nv,
             jacp: vec![0.0; 3 * nv],
             jacr: vec![0.0; 3 * nv],
@@ -199,13 +202,19 @@ impl Sim {
         unsafe { self.data.ffi_mut() }
     }
 
+    /// A task's own home configuration (default [`PANDA_HOME`]).
+    pub fn set_home(&mut self, home: [f64; 7]) {
+        self.home = home;
+    }
+
     /// Resets to the home pose with an open gripper, then recomputes kinematics.
     pub fn reset_home(&mut self) {
         let (m, d) = (self.m(), self.d());
         unsafe { ffi::mj_resetData(m, d) };
+        let home = self.home;
         let qpos = self.data.qpos_mut();
         for (i, &a) in self.arm_qpos.iter().enumerate() {
-            qpos[a] = PANDA_HOME[i];
+            qpos[a] = home[i];
         }
         self.forward();
     }
@@ -479,7 +488,7 @@ impl Sim {
         let mut tau = jac.transpose() * f;
 
         // Null-space torque (I - J^T Jbar^T) ddq with Jbar = M^-1 J^T Mx.
-        let home = Vec7::from(PANDA_HOME);
+        let home = Vec7::from(self.home);
         let ddq = -g.kp_null * (q - home) - kd_null * dq;
         let jbar_t_ddq = mx * (x_mat.transpose() * ddq);
         tau += ddq - jac.transpose() * jbar_t_ddq;

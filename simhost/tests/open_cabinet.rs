@@ -46,6 +46,10 @@ fn closed_drawer_is_no_success_and_an_opened_one_is() {
     let o = e.step(&zero).unwrap();
     assert!(!o.success && !o.terminated);
     assert!(o.dense_reward < 0.35, "{o:?}");
+    // Out of the way: a drawer set open by hand must not close on the fingers.
+    for _ in 0..6 {
+        e.step(&[0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]).unwrap();
+    }
 
     // Nearly there is not enough.
     set_drawer(&mut e, D_MAX - 0.01);
@@ -201,4 +205,31 @@ fn contact_disturbance_fires_in_both_forms_and_the_expert_recovers() {
     }
     assert!(forced > 0 && noisy > 0, "forced {forced}, noisy {noisy}");
     assert!(successes >= 8, "{successes}/{episodes}");
+}
+
+#[test]
+fn home_pose_already_straddles_a_square_on_bar() {
+    // At reset the TCP points down with its fingers closing across the bar: the only turn
+    // a grasp needs is the cabinet's yaw, drawn in [-0.25, 0.25] rad.
+    let mut e = env(5);
+    let spec = e.spec();
+    let (q, u) = (offset(spec, "q_tcp"), offset(spec, "open_dir"));
+    for _ in 0..5 {
+        let o = e.reset().to_vec();
+        let q_tcp = glam::DQuat::from_xyzw(
+            o[q + 1] as f64,
+            o[q + 2] as f64,
+            o[q + 3] as f64,
+            o[q] as f64,
+        );
+        let open = glam::DVec3::new(o[u] as f64, o[u + 1] as f64, o[u + 2] as f64);
+        // Fingers close along the TCP's y axis; it must lie along the opening direction.
+        let across = (q_tcp * glam::DVec3::Y).dot(open).abs();
+        assert!(
+            across > 0.25f64.cos() - 0.02,
+            "fingers {across} along open_dir"
+        );
+        let down = (q_tcp * glam::DVec3::Z).z;
+        assert!(down < -0.99, "TCP z axis {down}");
+    }
 }

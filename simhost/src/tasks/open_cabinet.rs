@@ -23,8 +23,11 @@
 //! noise or a forced move away from the handle with the gripper open (Env applies both; this
 //! task says what contact is and which way is away).
 //!
-//! Expert (Markovian, from the observation alone): turn the gripper a quarter turn so the
-//! fingers close across the bar, hover over the bar, descend once nearly turned, close, then
+//! Home: the wrist a quarter turn from Pick-Cube's, so the open fingers already straddle a
+//! square-on bar (the grasp turns only by the cabinet's yaw).
+//!
+//! Expert (Markovian, from the observation alone): turn the gripper square to the bar so the
+//! fingers close across it, hover over the bar, descend once nearly turned, close, then
 //! pull along `open_dir`. Closed but not on the bar (a slip, a forced move): open, rise and
 //! start over.
 
@@ -36,7 +39,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::safety::{SafetyLimits, Workspace};
-use crate::sim::{GeomOwner, PoseTarget, Sim, SimError};
+use crate::sim::{GeomOwner, PANDA_HOME, PoseTarget, Sim, SimError};
 use crate::task::{
     ActionSpec, DisturbanceKind, ObsField, POS_STEP, ROT_STEP, Reader, Spread, Task, TaskEval,
     TaskId, TaskSpec, Writer, delta_target, down_quat, field, privileged, rotation_between,
@@ -122,8 +125,17 @@ pub const D_MAX: f64 = 0.22;
 /// Controller target box: a margin beyond the workspace.
 const BOUNDS: ([f64; 3], [f64; 3]) = ([0.15, -0.4, 0.005], [0.8, 0.4, 0.5]);
 
+/// Home with the wrist a quarter turn from [`PANDA_HOME`]: the open fingers already straddle
+/// a square-on bar, so a grasp needs only the cabinet's yaw (±0.25 rad) turned, not 90°.
+pub const HOME: [f64; 7] = {
+    let mut q = PANDA_HOME;
+    q[6] -= FRAC_PI_2;
+    q
+};
+
 pub fn build() -> Result<(Sim, Box<dyn Task>), SimError> {
-    let sim = Sim::from_scene("open-cabinet", SCENE)?;
+    let mut sim = Sim::from_scene("open-cabinet", SCENE)?;
+    sim.set_home(HOME);
     let task = OpenCabinet::new(&sim)?;
     Ok((sim, Box::new(task)))
 }
@@ -179,7 +191,7 @@ impl OpenCabinet {
 
 /// Gripper pointing down with its fingers closing along `open_dir` (across the bar), so the
 /// finger behind the bar pulls the drawer by contact force, not by friction alone. Of the two
-/// symmetric choices this is the one a quarter turn from home, continuous in the cabinet yaw.
+/// symmetric choices this is the one at [`HOME`], continuous in the cabinet yaw.
 fn grasp_quat(open_dir: DVec3) -> DQuat {
     let yaw = (-open_dir.y).atan2(-open_dir.x);
     DQuat::from_rotation_z(yaw + FRAC_PI_2) * down_quat()
