@@ -3,7 +3,7 @@
 
 use mujoco_rs::prelude::MjtObjBase;
 use simhost::expert::run_expert;
-use simhost::task::{TaskId, TaskSpec};
+use simhost::task::{Reader, TaskId, TaskSpec};
 use simhost::tasks::open_cabinet::D_MAX;
 use simhost::{Env, EnvConfig, RewardMode};
 
@@ -212,17 +212,10 @@ fn home_pose_already_straddles_a_square_on_bar() {
     // At reset the TCP points down with its fingers closing across the bar: the only turn
     // a grasp needs is the cabinet's yaw, drawn in [-0.25, 0.25] rad.
     let mut e = env(5);
-    let spec = e.spec();
-    let (q, u) = (offset(spec, "q_tcp"), offset(spec, "open_dir"));
+    let spec = *e.spec();
     for _ in 0..5 {
-        let o = e.reset().to_vec();
-        let q_tcp = glam::DQuat::from_xyzw(
-            o[q + 1] as f64,
-            o[q + 2] as f64,
-            o[q + 3] as f64,
-            o[q] as f64,
-        );
-        let open = glam::DVec3::new(o[u] as f64, o[u + 1] as f64, o[u + 2] as f64);
+        let o = Reader::new(e.reset(), &spec);
+        let (q_tcp, open) = (o.quat("q_tcp"), o.vec3("open_dir"));
         // Fingers close along the TCP's y axis; it must lie along the opening direction.
         let across = (q_tcp * glam::DVec3::Y).dot(open).abs();
         assert!(
