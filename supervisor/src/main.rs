@@ -109,6 +109,13 @@ struct ExpertArgs {
     disturb: bool,
     #[arg(long, value_parser = parse_spread, default_value = "standard")]
     spread: simhost::Spread,
+    /// Uniform random actions instead of the expert (the gripper a fair coin): how often
+    /// unguided exploration breaks the safety rules.
+    #[arg(long)]
+    random: bool,
+    /// With `--random`: the continuous components are drawn from [-scale, scale].
+    #[arg(long, default_value_t = 1.0, requires = "random")]
+    scale: f32,
     #[arg(long)]
     json: bool,
 }
@@ -907,18 +914,28 @@ fn expert(a: ExpertArgs) -> Result<()> {
     let mut cfg = EnvConfig::new(a.task, a.seed);
     cfg.disturb = a.disturb;
     cfg.spread = a.spread;
-    let r = simhost::expert::run_expert(cfg, a.episodes)
-        .with_context(|| format!("running the {} expert", a.task))?;
+    if !(a.scale > 0.0 && a.scale <= 1.0) {
+        anyhow::bail!("--scale must be in (0, 1], got {}", a.scale);
+    }
+    let driver = if a.random {
+        simhost::expert::Driver::Random { scale: a.scale }
+    } else {
+        simhost::expert::Driver::Expert
+    };
+    let r = simhost::expert::run_episodes(cfg, a.episodes, driver)
+        .with_context(|| format!("running the {} {} driver", a.task, driver.name()))?;
     println!(
-        "{}: {} episodes (seed {}, disturb {}): success {:.1} %, mean episode length {:.1}, \
-         violations {}, disturbed episodes {}",
+        "{} ({}): {} episodes (seed {}, disturb {}): success {:.1} %, mean episode length {:.1}, \
+         violations {} {:?}, disturbed episodes {}",
         r.task,
+        r.driver,
         r.episodes,
         r.seed,
         r.disturb,
         100.0 * r.success_rate,
         r.mean_episode_len,
         r.violations,
+        r.violations_by_rule,
         r.disturbed_episodes
     );
     if a.json {
