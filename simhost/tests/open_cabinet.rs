@@ -2,9 +2,9 @@
 //! disturbance, with real physics.
 
 use mujoco_rs::prelude::MjtObjBase;
-use simhost::expert::run_expert;
-use simhost::task::{Reader, TaskId, TaskSpec};
-use simhost::tasks::open_cabinet::D_MAX;
+use simhost::expert::{Driver, run_episodes, run_expert};
+use simhost::task::{ROT_STEP, Reader, TaskId, TaskSpec};
+use simhost::tasks::open_cabinet::{D_MAX, OC_ROT_STEP};
 use simhost::{Env, EnvConfig, RewardMode};
 
 fn offset(spec: &TaskSpec, name: &str) -> usize {
@@ -225,4 +225,25 @@ fn home_pose_already_straddles_a_square_on_bar() {
         let down = (q_tcp * glam::DVec3::Z).z;
         assert!(down < -0.99, "TCP z axis {down}");
     }
+}
+
+#[test]
+fn random_exploration_rarely_trips_the_wrist() {
+    // At the common rotation step uniformly random actions ended about a quarter of the
+    // episodes by a joint-velocity violation (47 of 200, seed 7); at the task's half step
+    // about 3 % (6 of 200). A repeated run is the same: the driver is seeded.
+    let cfg = EnvConfig::new(TaskId::OpenCabinet, 7);
+    let a = run_episodes(cfg, 40, Driver::Random { scale: 1.0 }).unwrap();
+    const { assert!(OC_ROT_STEP < ROT_STEP) };
+    assert!(
+        a.violations <= 4,
+        "{} of 40: {:?}",
+        a.violations,
+        a.violations_by_rule
+    );
+    assert_eq!((a.driver, a.episodes), ("random", 40));
+    // Pulling a drawer 22 cm open is out of reach of random actions.
+    assert_eq!(a.success_rate, 0.0);
+    let b = run_episodes(cfg, 40, Driver::Random { scale: 1.0 }).unwrap();
+    assert_eq!(a, b);
 }

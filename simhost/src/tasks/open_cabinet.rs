@@ -125,6 +125,13 @@ pub const D_MAX: f64 = 0.22;
 /// Controller target box: a margin beyond the workspace.
 const BOUNDS: ([f64; 3], [f64; 3]) = ([0.15, -0.4, 0.005], [0.8, 0.4, 0.5]);
 
+/// Radians per unit of rotational action per control step: half of [`ROT_STEP`]. With the
+/// fingers already across the bar at home a grasp turns at most the cabinet's yaw (0.25 rad),
+/// and the expert's episodes are as long at either step. At the full step uniformly random
+/// actions drive the wrist past its velocity limit in 47 of 200 episodes, at half of it in 6
+/// (`gains expert --random`): early exploration is not spent on 4-step episodes.
+pub const OC_ROT_STEP: f64 = 0.5 * ROT_STEP;
+
 /// Home with the wrist a quarter turn from [`PANDA_HOME`]: the open fingers already straddle
 /// a square-on bar, so a grasp needs only the cabinet's yaw (±0.25 rad) turned, not 90°.
 pub const HOME: [f64; 7] = {
@@ -215,7 +222,8 @@ impl Task for OpenCabinet {
 
     fn command(&self, sim: &Sim, a: &[f32]) -> PoseTarget {
         let dpos = DVec3::new(a[0] as f64, a[1] as f64, a[2] as f64);
-        let drot = DVec3::new(a[3] as f64, a[4] as f64, a[5] as f64);
+        // delta_target scales by ROT_STEP.
+        let drot = DVec3::new(a[3] as f64, a[4] as f64, a[5] as f64) * (OC_ROT_STEP / ROT_STEP);
         delta_target(sim, dpos, Some(drot), a[6] as f64, &BOUNDS)
     }
 
@@ -285,7 +293,7 @@ impl Task for OpenCabinet {
         let dp = (goal - tcp) / POS_STEP;
         // Limit the rotation by its norm, not per axis: a full turn about three axes at once
         // drives the wrist past its velocity limit.
-        let dr = (rot / ROT_STEP * 2.0).clamp_length_max(1.0);
+        let dr = (rot / OC_ROT_STEP * 2.0).clamp_length_max(1.0);
         for i in 0..3 {
             action[i] = (dp[i] as f32 * 1.5).clamp(-1.0, 1.0);
             action[i + 3] = (dr[i] as f32).clamp(-1.0, 1.0);
