@@ -1243,7 +1243,8 @@ pub struct Decision {
 /// How an exploring policy picks among samples.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Selection {
-    /// GAINS: best of N candidates by the lower-tail score.
+    /// GAINS: best of N candidates by the lower-tail score (once the critics have been
+    /// updated: see [`Policy::act_into`]).
     Pessimistic,
     /// IBRL: the RL sample or the BC action, whichever has the higher Q_min.
     Ibrl,
@@ -1574,7 +1575,12 @@ impl Policy {
             row[..o].copy_from_slice(obs);
             row[o..].copy_from_slice(act);
         }
-        if self.selection == Selection::Single {
+        // Untrained critics (version 0: no update yet) carry no lower tail to be pessimistic
+        // about, and a random network's argmax over actions is one fixed direction per
+        // state: picking by it drives every warm-up episode the same way, into the workspace
+        // wall or the wrist's velocity limit. So GAINS samples pi until its first update.
+        let untrained = self.selection == Selection::Pessimistic && self.w.version == 0;
+        if self.selection == Selection::Single || untrained {
             action.copy_from_slice(&self.x[o..oa]);
             return Ok(gripper);
         }

@@ -609,6 +609,51 @@ fn pessimistic_selection_on_a_hand_built_critic() {
     );
 }
 
+/// Before its first update GAINS explores by one sample of pi (its critics are untrained);
+/// after it, by the best of N candidates. Compared decision by decision with the
+/// `pessimistic_exploration = false` policy on the same weights and seed: the first decision
+/// of a fresh policy draws the same first sample in both.
+#[test]
+fn untrained_gains_samples_pi_until_its_first_update() {
+    let cfg = small(Method::Gains);
+    let single = AgentConfig {
+        ablation: Ablation {
+            pessimistic_exploration: false,
+            ..cfg.ablation
+        },
+        ..cfg.clone()
+    };
+    let mut agent = Agent::new(&cfg).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let mut obs = vec![0.0f32; cfg.obs_dim];
+    normal_fill(&mut rng, &mut obs);
+    let first = |c: &AgentConfig, w: &crate::PolicyWeights, seed: u64| {
+        let mut p = crate::Policy::new(c, w.clone(), seed).unwrap();
+        p.act(&obs, Mode::Explore).unwrap().action
+    };
+    let w0 = agent.weights().unwrap();
+    assert_eq!(w0.version, 0);
+    for seed in 0..8 {
+        assert_eq!(
+            first(&cfg, &w0, seed),
+            first(&single, &w0, seed),
+            "seed {seed}"
+        );
+    }
+    agent.update(&batch(&cfg, 6)).unwrap();
+    let w1 = agent.weights().unwrap();
+    assert_eq!(w1.version, 1);
+    // With 16 candidates the first one wins by chance 1 in 16 times per seed.
+    let differ = (0..8)
+        .filter(|&seed| first(&cfg, &w1, seed) != first(&single, &w1, seed))
+        .count();
+    assert!(
+        differ >= 4,
+        "the trained critics chose candidate 0 in {} of 8",
+        8 - differ
+    );
+}
+
 #[test]
 fn agent_and_policy_can_move_to_another_thread() {
     fn is_send<T: Send>() {}
