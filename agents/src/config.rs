@@ -176,6 +176,11 @@ pub struct AgentConfig {
     pub tau_th: f32,
     /// Candidate actions N sampled for pessimistic exploration.
     pub candidates: usize,
+    /// `false` (default): GAINS samples pi until its critics' first update (weights version
+    /// 0), since untrained critics have no lower tail to be pessimistic about. `true`: the
+    /// best of N from the first decision, as the benchmarks need to time the real decision
+    /// while their learner never updates. Not in the paper.
+    pub pessimistic_untrained: bool,
     /// The actor and the temperature step on every `actor_every`-th update; the updates
     /// between train the critics alone (HIL-SERL's critic-to-actor ratio, `cta_ratio`). 1 =
     /// every update trains all. Not in the paper's table.
@@ -244,6 +249,7 @@ impl Default for AgentConfig {
             success_reward: 10.0,
             tau_th: 0.5,
             candidates: 16,
+            pessimistic_untrained: false,
             actor_every: 1,
             explore_precision: Precision::Int8,
             bf16_explore: None,

@@ -1244,7 +1244,7 @@ pub struct Decision {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Selection {
     /// GAINS: best of N candidates by the lower-tail score (once the critics have been
-    /// updated: see [`Policy::act_into`]).
+    /// updated, unless `pessimistic_untrained`: see `Policy::act_normalized`).
     Pessimistic,
     /// IBRL: the RL sample or the BC action, whichever has the higher Q_min.
     Ibrl,
@@ -1262,6 +1262,8 @@ pub struct Policy {
     atoms: usize,
     lower: usize,
     selection: Selection,
+    /// Pessimistic selection waits for the first update (weights version > 0).
+    sample_untrained: bool,
     pub(crate) rng: ChaCha8Rng,
     scratch: Scratch,
     head: Vec<f32>,
@@ -1351,6 +1353,7 @@ impl Policy {
             atoms: cfg.atoms(),
             lower: cfg.lower_tail_atoms(),
             selection,
+            sample_untrained: !cfg.pessimistic_untrained,
             rng: ChaCha8Rng::seed_from_u64(seed),
             scratch: Scratch::default(),
             head: vec![0.0; 2 * a],
@@ -1579,7 +1582,9 @@ impl Policy {
         // about, and a random network's argmax over actions is one fixed direction per
         // state: picking by it drives every warm-up episode the same way, into the workspace
         // wall or the wrist's velocity limit. So GAINS samples pi until its first update.
-        let untrained = self.selection == Selection::Pessimistic && self.w.version == 0;
+        let untrained = self.selection == Selection::Pessimistic
+            && self.sample_untrained
+            && self.w.version == 0;
         if self.selection == Selection::Single || untrained {
             action.copy_from_slice(&self.x[o..oa]);
             return Ok(gripper);

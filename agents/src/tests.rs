@@ -640,6 +640,15 @@ fn untrained_gains_samples_pi_until_its_first_update() {
             "seed {seed}"
         );
     }
+    // The benchmarks' switch: the best of N from the first decision.
+    let from_start = AgentConfig {
+        pessimistic_untrained: true,
+        ..cfg.clone()
+    };
+    let differ = (0..8)
+        .filter(|&seed| first(&from_start, &w0, seed) != first(&single, &w0, seed))
+        .count();
+    assert!(differ >= 4, "candidate 0 in {} of 8", 8 - differ);
     agent.update(&batch(&cfg, 6)).unwrap();
     let w1 = agent.weights().unwrap();
     assert_eq!(w1.version, 1);

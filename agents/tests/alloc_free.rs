@@ -18,6 +18,8 @@ fn config(method: Method, precision: Precision) -> AgentConfig {
         gripper_explore_hold: 3,
         obs_shift: vec![0.1; 29],
         obs_scale: vec![2.0; 29],
+        // Untrained weights (version 0): GAINS would sample pi alone; score the candidates.
+        pessimistic_untrained: true,
         ..AgentConfig::default()
     }
 }

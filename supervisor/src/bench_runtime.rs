@@ -93,7 +93,10 @@ pub fn bench_config(o: &BenchOptions) -> Result<RunConfig> {
         cfg.supervisor.cpu_placement = p;
     }
     let spread = simhost::process::parse_spread(&cfg.run.spread)?;
-    let agent = crate::inprocess::agent_config_for(o.task, spread, agents::Method::Gains, o.seed)?;
+    let mut agent =
+        crate::inprocess::agent_config_for(o.task, spread, agents::Method::Gains, o.seed)?;
+    // The learner may never update here: time the real decision (best of N) regardless.
+    agent.pessimistic_untrained = true;
     cfg.agent = toml::from_str(&agent.to_toml_string()?)?;
     fresh_prefix(&mut cfg)?;
     Ok(cfg)
