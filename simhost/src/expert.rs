@@ -13,7 +13,7 @@ pub enum Driver {
     /// The task's built-in expert.
     Expert,
     /// Uniform random actions over the whole action space (continuous components in
-    /// [-scale, scale], the gripper a fair coin), seeded from the episode seed: how often
+    /// [-scale, scale], the gripper a fair coin), seeded from the run's seed: how often
     /// unguided exploration breaks the safety rules, i.e. the margin the action scales leave.
     Random { scale: f32 },
 }
