@@ -247,7 +247,7 @@ pub trait Task: Send {
 
 /// Metres per unit of positional action per control step.
 pub const POS_STEP: f64 = 0.04;
-/// Radians per unit of rotational action per control step.
+/// Radians per unit of rotational action per control step (Pick-Cube; a task may use its own).
 pub const ROT_STEP: f64 = 0.15;
 
 /// Gripper pointing straight down, fingers closing along world y (the home orientation).
@@ -257,7 +257,10 @@ pub fn down_quat() -> DQuat {
 
 /// End-effector delta command: target = current TCP pose + delta, clamped to `bounds`
 /// (a box somewhat larger than the safety workspace, so a policy can still leave the
-/// workspace and be judged for it, but never commands the arm far away).
+/// workspace and be judged for it, but never commands the arm far away). `dpos` is in
+/// action units (scaled by [`POS_STEP`]); `drot` is the turn itself (world-frame scaled axis,
+/// radians: the task scales its action by its own rotation step), `None` holds the TCP
+/// pointing down.
 pub fn delta_target(
     sim: &Sim,
     dpos: DVec3,
@@ -269,7 +272,6 @@ pub fn delta_target(
     let pos = p.clamp(DVec3::from_array(bounds.0), DVec3::from_array(bounds.1));
     let quat = match drot {
         Some(r) => {
-            let r = r * ROT_STEP;
             let dq = if r.length() > 1e-12 {
                 DQuat::from_scaled_axis(r)
             } else {

@@ -222,8 +222,7 @@ impl Task for OpenCabinet {
 
     fn command(&self, sim: &Sim, a: &[f32]) -> PoseTarget {
         let dpos = DVec3::new(a[0] as f64, a[1] as f64, a[2] as f64);
-        // delta_target scales by ROT_STEP.
-        let drot = DVec3::new(a[3] as f64, a[4] as f64, a[5] as f64) * (OC_ROT_STEP / ROT_STEP);
+        let drot = DVec3::new(a[3] as f64, a[4] as f64, a[5] as f64) * OC_ROT_STEP;
         delta_target(sim, dpos, Some(drot), a[6] as f64, &BOUNDS)
     }
 

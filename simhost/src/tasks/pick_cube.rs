@@ -131,7 +131,7 @@ impl Task for PickCube {
         let dpos = DVec3::new(a[0] as f64, a[1] as f64, a[2] as f64);
         // The spec says which components this spread applies (and sizes the agent by it).
         let drot = (SPEC.action.driven(self.spread) == SPEC.action.continuous.len())
-            .then(|| DVec3::new(a[3] as f64, a[4] as f64, a[5] as f64));
+            .then(|| DVec3::new(a[3] as f64, a[4] as f64, a[5] as f64) * ROT_STEP);
         delta_target(sim, dpos, drot, a[6] as f64, &BOUNDS)
     }
 
