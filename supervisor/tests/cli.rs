@@ -2,15 +2,20 @@
 
 use std::process::Command;
 
+mod common;
+use common::Cleanup;
+
 fn gains() -> Command {
     Command::new(env!("CARGO_BIN_EXE_gains"))
 }
 
-/// A fresh empty folder under the temp dir, unique to this test process.
-fn empty_dir(name: &str) -> std::path::PathBuf {
+/// A fresh empty folder under the temp dir, unique to this test process, removed when the
+/// test passes.
+fn empty_dir(name: &str) -> Cleanup {
     let dir = std::env::temp_dir().join(format!("gains-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
-    dir
+    Cleanup(dir)
 }
 
 /// Fails unless the command failed and its stderr names every one of `needles`.
@@ -118,6 +123,7 @@ fn wrapper_refuses_a_deps_folder_without_the_library() {
 fn in_process_training_runs_labels_interventions_and_checkpoints() {
     let out = std::env::temp_dir().join(format!("gains-train-smoke-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&out);
+    let _cleanup = Cleanup(out.clone());
     let o = gains()
         .args([
             "train",
@@ -191,7 +197,6 @@ fn in_process_training_runs_labels_interventions_and_checkpoints() {
         .unwrap()
         .len();
     assert!(online > 0);
-    let _ = std::fs::remove_dir_all(&out);
 }
 
 #[test]

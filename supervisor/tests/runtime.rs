@@ -8,6 +8,9 @@ use std::time::{Duration, Instant};
 use shm_schema::config::RunConfig;
 use shm_schema::{Bus, Channel, Frame, Heartbeat, Role, frame};
 
+mod common;
+use common::Cleanup;
+
 fn gains() -> Command {
     Command::new(env!("CARGO_BIN_EXE_gains"))
 }
@@ -119,6 +122,7 @@ fn pid(b: &[Option<Heartbeat>; 5], r: Role) -> u32 {
 #[test]
 fn five_processes_train_pick_cube_and_every_transition_arrives() {
     let dir = run_dir("full");
+    let _cleanup = Cleanup(dir.clone());
     let cfg = write_config(&dir, "\n[run]\nrecord_latency = true\n");
     let out = gains()
         .args([
@@ -212,6 +216,7 @@ fn five_processes_train_pick_cube_and_every_transition_arrives() {
 #[test]
 fn every_killed_process_is_restarted_and_the_run_finishes() {
     let dir = run_dir("kill");
+    let _cleanup = Cleanup(dir.clone());
     let cfg = write_config(&dir, "");
     let mut child = gains()
         .args([
@@ -293,6 +298,7 @@ fn every_killed_process_is_restarted_and_the_run_finishes() {
 #[test]
 fn a_killed_run_is_cleaned_up_by_the_next_one() {
     let dir = run_dir("crash");
+    let _cleanup = Cleanup(dir.clone());
     let cfg = write_config(&dir, "");
     let mut child = spawn_long_run(&dir, &cfg, &[]);
     let rc = wait_config(&dir, &mut child);
@@ -351,6 +357,7 @@ fn a_killed_run_is_cleaned_up_by_the_next_one() {
 #[test]
 fn realtime_watchdog_holds_within_two_periods_of_a_stalled_actor() {
     let dir = run_dir("stall");
+    let _cleanup = Cleanup(dir.clone());
     let cfg = write_config(&dir, "");
     let mut child = spawn_long_run(&dir, &cfg, &["--mode", "realtime", "--operator", "none"]);
     let rc = wait_config(&dir, &mut child);
@@ -433,6 +440,7 @@ fn realtime_watchdog_holds_within_two_periods_of_a_stalled_actor() {
 #[test]
 fn status_shows_every_process_of_a_live_run() {
     let dir = run_dir("status");
+    let _cleanup = Cleanup(dir.clone());
     let cfg = write_config(&dir, "");
     let two_cpus = std::thread::available_parallelism().map_or(1, |n| n.get()) >= 2;
     let placement: &[&str] = if two_cpus {
