@@ -210,9 +210,10 @@ pub fn evaluate_run(
     seed: u64,
     disturb: bool,
     mode: Mode,
+    trace: Option<&mut dyn Write>,
 ) -> Result<EvalReport> {
     let ck = run.join("checkpoints").join("latest.safetensors");
-    evaluate_checkpoint(run, &ck, trials, seed, disturb, mode)
+    evaluate_checkpoint(run, &ck, trials, seed, disturb, mode, trace)
 }
 
 /// The learning curve of a run: each `checkpoints/step_<N>.safetensors` snapshot evaluated
@@ -239,7 +240,7 @@ pub fn evaluate_curve(run: &Path, trials: u32, seed: u64) -> Result<Vec<(u64, Ev
         .map(|(step, p)| {
             Ok((
                 step,
-                evaluate_checkpoint(run, &p, trials, seed, false, Mode::Eval)?,
+                evaluate_checkpoint(run, &p, trials, seed, false, Mode::Eval, None)?,
             ))
         })
         .collect()
@@ -252,6 +253,7 @@ pub fn evaluate_checkpoint(
     seed: u64,
     disturb: bool,
     mode: Mode,
+    trace: Option<&mut dyn Write>,
 ) -> Result<EvalReport> {
     let cfg_path = run.join("config.toml");
     let text = std::fs::read_to_string(&cfg_path)
@@ -277,7 +279,15 @@ pub fn evaluate_checkpoint(
     agent
         .load(ck)
         .with_context(|| format!("loading {}", ck.display()))?;
-    evaluate_with(&agent, task, spread, seed, trials, disturb, mode)
+    let setup = EvalSetup {
+        task,
+        spread,
+        seed,
+        trials,
+        disturb,
+        mode,
+    };
+    evaluate_with(&agent, &setup, trace)
 }
 
 fn evaluate(
@@ -287,7 +297,15 @@ fn evaluate(
     seed: u64,
     trials: u32,
 ) -> Result<(f64, f64, f64)> {
-    let e = evaluate_with(agent, task, spread, seed, trials, false, Mode::Eval)?;
+    let setup = EvalSetup {
+        task,
+        spread,
+        seed,
+        trials,
+        disturb: false,
+        mode: Mode::Eval,
+    };
+    let e = evaluate_with(agent, &setup, None)?;
     Ok((e.success_rate, e.violation_rate, e.mean_episode_len))
 }
 
@@ -302,25 +320,49 @@ pub struct EpisodeTrace {
     pub gripper_changes: u32,
 }
 
-fn evaluate_with(
-    agent: &Agent,
+/// What an evaluation runs: task, layout, seeds and how the policy acts.
+struct EvalSetup {
     task: TaskId,
     spread: Spread,
     seed: u64,
     trials: u32,
     disturb: bool,
     mode: Mode,
+}
+
+/// The header of `gains eval --trace`: one row per control step, the observation the policy
+/// saw (fields as the task names them, `p_tcp.0` ..), the action the env got, the dense
+/// progress after the step and, on an episode's last step, how it ended.
+fn trace_header(spec: &simhost::task::TaskSpec) -> String {
+    let mut cols = vec!["episode".to_string(), "step".to_string()];
+    for f in spec.obs {
+        cols.extend((0..f.dim).map(|i| format!("{}.{i}", f.name)));
+    }
+    cols.extend(spec.action.continuous.iter().map(|c| format!("a.{c}")));
+    cols.extend(spec.action.discrete.map(|d| format!("a.{d}")));
+    cols.extend(["progress".to_string(), "end".to_string()]);
+    cols.join(",")
+}
+
+fn evaluate_with(
+    agent: &Agent,
+    e: &EvalSetup,
+    mut trace: Option<&mut dyn Write>,
 ) -> Result<EvalReport> {
-    let mut policy = snapshot_policy(agent, seed)?;
-    let mut cfg = EnvConfig::new(task, seed);
-    cfg.spread = spread;
+    let mut policy = snapshot_policy(agent, e.seed)?;
+    let mut cfg = EnvConfig::new(e.task, e.seed);
+    cfg.spread = e.spread;
     cfg.reward = RewardMode::Sparse;
-    cfg.disturb = disturb;
+    cfg.disturb = e.disturb;
     let mut env = Env::new(cfg)?;
     let mut action = vec![0.0f32; env.spec().action.dim()];
-    let mut episodes = Vec::with_capacity(trials as usize);
+    let mut episodes = Vec::with_capacity(e.trials as usize);
     let n_cont = env.spec().action.continuous.len();
-    for _ in 0..trials {
+    if let Some(w) = trace.as_mut() {
+        writeln!(w, "{}", trace_header(env.spec()))?;
+    }
+    let mode = e.mode;
+    for episode in 0..e.trials {
         let mut obs = env.reset().to_vec();
         policy.new_episode();
         let (mut max_dense, mut changes, mut last_grip) = (f32::MIN, 0u32, None);
@@ -332,6 +374,19 @@ fn evaluate_with(
                 last_grip = Some(g);
             }
             let o = env.step(&action)?;
+            if let Some(w) = trace.as_mut() {
+                let end = match (o.success, o.violation, o.terminated || o.truncated) {
+                    (true, _, _) => "success",
+                    (_, Some(v), _) => v.name(),
+                    (_, None, true) => "timeout",
+                    _ => "",
+                };
+                write!(w, "{episode},{}", o.step.saturating_sub(1))?;
+                for v in obs.iter().chain(&action) {
+                    write!(w, ",{v}")?;
+                }
+                writeln!(w, ",{},{end}", o.dense_reward)?;
+            }
             obs.copy_from_slice(env.obs());
             max_dense = max_dense.max(o.dense_reward);
             if o.terminated || o.truncated {
@@ -347,13 +402,16 @@ fn evaluate_with(
             }
         }
     }
-    let n = f64::from(trials.max(1));
+    if let Some(w) = trace.as_mut() {
+        w.flush()?;
+    }
+    let n = f64::from(e.trials.max(1));
     let share = |f: fn(&EpisodeTrace) -> bool| episodes.iter().filter(|e| f(e)).count() as f64 / n;
     Ok(EvalReport {
         success_rate: share(|e| e.success),
         violation_rate: share(|e| e.violation.is_some()),
         mean_episode_len: episodes.iter().map(|e| f64::from(e.len)).sum::<f64>() / n,
-        trials,
+        trials: e.trials,
         episodes,
     })
 }

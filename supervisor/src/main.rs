@@ -60,6 +60,10 @@ struct EvalArgs {
     /// tail) instead of the deterministic policy: shows whether the actor lags its critics.
     #[arg(long)]
     explore: bool,
+    /// Write every control step to this CSV (episode, step, the observation by field, the
+    /// action, progress, how the episode ended): where and how a policy fails, step by step.
+    #[arg(long)]
+    trace: Option<PathBuf>,
     #[arg(long)]
     json: bool,
 }
@@ -635,6 +639,7 @@ fn train(a: TrainArgs) -> Result<()> {
             seed.wrapping_add(1_000_003),
             false,
             agents::Mode::Eval,
+            None,
         )?;
         println!(
             "evaluation ({} trials, deterministic, no intervention): success {:.1} %, violations {:.1} %, mean episode length {:.1}",
@@ -724,6 +729,12 @@ fn eval(a: EvalArgs) -> Result<()> {
         print_curve(&a.run, a.trials, a.seed)?;
         return Ok(());
     }
+    let mut trace = match &a.trace {
+        Some(p) => Some(std::io::BufWriter::new(
+            std::fs::File::create(p).with_context(|| format!("creating {}", p.display()))?,
+        )),
+        None => None,
+    };
     let e = inprocess::evaluate_run(
         &a.run,
         a.trials,
@@ -734,6 +745,7 @@ fn eval(a: EvalArgs) -> Result<()> {
         } else {
             agents::Mode::Eval
         },
+        trace.as_mut().map(|w| w as &mut dyn std::io::Write),
     )?;
     for (i, t) in e.episodes.iter().enumerate().filter(|_| a.episodes) {
         println!(

@@ -192,6 +192,45 @@ fn in_process_training_runs_labels_interventions_and_checkpoints() {
         let rate = j["success_rate"].as_f64().unwrap();
         assert!((0.0..=1.0).contains(&rate), "{j}");
     }
+    // The step-by-step trace: Pick-Cube's 29 observation and 7 action columns, one row per
+    // step, every episode ending once, in agreement with the report.
+    let trace = out.join("trace.csv");
+    let e = gains()
+        .args(["eval", "--trials", "3", "--json", "--run"])
+        .arg(&out)
+        .arg("--trace")
+        .arg(&trace)
+        .output()
+        .unwrap();
+    assert!(e.status.success(), "{}", String::from_utf8_lossy(&e.stderr));
+    let j = last_json_line(&e.stdout);
+    let text = std::fs::read_to_string(&trace).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    assert_eq!(header.len(), 2 + 29 + 7 + 2, "{header:?}");
+    assert_eq!(&header[..3], &["episode", "step", "q.0"]);
+    assert!(header.contains(&"p_cube.2") && header.contains(&"a.gripper"));
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert!(rows.iter().all(|r| r.len() == header.len()));
+    let ends: Vec<&Vec<&str>> = rows
+        .iter()
+        .filter(|r| !r[header.len() - 1].is_empty())
+        .collect();
+    assert_eq!(ends.len(), 3, "one end per episode");
+    let mean_len = j["mean_episode_len"].as_f64().unwrap();
+    assert!(
+        (rows.len() as f64 - 3.0 * mean_len).abs() < 1e-9,
+        "{} rows, {j}",
+        rows.len()
+    );
+    let successes = ends
+        .iter()
+        .filter(|r| r[header.len() - 1] == "success")
+        .count();
+    assert!((successes as f64 / 3.0 - j["success_rate"].as_f64().unwrap()).abs() < 1e-9);
+    for (i, r) in ends.iter().enumerate() {
+        assert_eq!(r[0], i.to_string());
+    }
     // The expert's steps went to the intervention buffer too (header + records).
     let online = std::fs::metadata(out.join("buffers/online.buf"))
         .unwrap()
