@@ -346,28 +346,27 @@ fn trace_header(spec: &simhost::task::TaskSpec) -> String {
 
 fn evaluate_with(
     agent: &Agent,
-    e: &EvalSetup,
+    setup: &EvalSetup,
     mut trace: Option<&mut dyn Write>,
 ) -> Result<EvalReport> {
-    let mut policy = snapshot_policy(agent, e.seed)?;
-    let mut cfg = EnvConfig::new(e.task, e.seed);
-    cfg.spread = e.spread;
+    let mut policy = snapshot_policy(agent, setup.seed)?;
+    let mut cfg = EnvConfig::new(setup.task, setup.seed);
+    cfg.spread = setup.spread;
     cfg.reward = RewardMode::Sparse;
-    cfg.disturb = e.disturb;
+    cfg.disturb = setup.disturb;
     let mut env = Env::new(cfg)?;
     let mut action = vec![0.0f32; env.spec().action.dim()];
-    let mut episodes = Vec::with_capacity(e.trials as usize);
+    let mut episodes = Vec::with_capacity(setup.trials as usize);
     let n_cont = env.spec().action.continuous.len();
     if let Some(w) = trace.as_mut() {
         writeln!(w, "{}", trace_header(env.spec()))?;
     }
-    let mode = e.mode;
-    for episode in 0..e.trials {
+    for episode in 0..setup.trials {
         let mut obs = env.reset().to_vec();
         policy.new_episode();
         let (mut max_dense, mut changes, mut last_grip) = (f32::MIN, 0u32, None);
         loop {
-            let d = policy.act(&obs, mode)?;
+            let d = policy.act(&obs, setup.mode)?;
             to_env_action(&d, &mut action);
             if let Some(&g) = action.get(n_cont) {
                 changes += u32::from(last_grip.is_some_and(|l| l != g));
@@ -405,13 +404,13 @@ fn evaluate_with(
     if let Some(w) = trace.as_mut() {
         w.flush()?;
     }
-    let n = f64::from(e.trials.max(1));
+    let n = f64::from(setup.trials.max(1));
     let share = |f: fn(&EpisodeTrace) -> bool| episodes.iter().filter(|e| f(e)).count() as f64 / n;
     Ok(EvalReport {
         success_rate: share(|e| e.success),
         violation_rate: share(|e| e.violation.is_some()),
         mean_episode_len: episodes.iter().map(|e| f64::from(e.len)).sum::<f64>() / n,
-        trials: e.trials,
+        trials: setup.trials,
         episodes,
     })
 }
