@@ -320,6 +320,21 @@ pub struct EpisodeTrace {
     pub gripper_changes: u32,
 }
 
+impl EpisodeTrace {
+    /// `success`, the violated rule, or `timeout`.
+    pub fn outcome(&self) -> &'static str {
+        outcome(self.success, self.violation)
+    }
+}
+
+fn outcome(success: bool, violation: Option<&'static str>) -> &'static str {
+    match (success, violation) {
+        (true, _) => "success",
+        (false, Some(v)) => v,
+        (false, None) => "timeout",
+    }
+}
+
 /// What an evaluation runs: task, layout, seeds and how the policy acts.
 struct EvalSetup {
     task: TaskId,
@@ -374,11 +389,10 @@ fn evaluate_with(
             }
             let o = env.step(&action)?;
             if let Some(w) = trace.as_mut() {
-                let end = match (o.success, o.violation, o.terminated || o.truncated) {
-                    (true, _, _) => "success",
-                    (_, Some(v), _) => v.name(),
-                    (_, None, true) => "timeout",
-                    _ => "",
+                let end = if o.terminated || o.truncated {
+                    outcome(o.success, o.violation.map(|v| v.name()))
+                } else {
+                    ""
                 };
                 write!(w, "{episode},{}", o.step.saturating_sub(1))?;
                 for v in obs.iter().chain(&action) {

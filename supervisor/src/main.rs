@@ -751,11 +751,7 @@ fn eval(a: EvalArgs) -> Result<()> {
         println!(
             "episode {i:3}: {:>3} steps, {:<16} best progress {:.3}, final {:.3}, gripper changes {}",
             t.len,
-            if t.success {
-                "success"
-            } else {
-                t.violation.unwrap_or("timeout")
-            },
+            t.outcome(),
             t.max_dense,
             t.final_dense,
             t.gripper_changes
