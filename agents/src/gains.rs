@@ -13,6 +13,8 @@
 //! Decisions (pessimistic exploration, Eq. of the same name) run on a [`Policy`], the
 //! inference copy the learner publishes to the actor.
 
+use std::mem::MaybeUninit;
+
 use candle_core::{Device, Tensor, Var, backprop::GradStore};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -904,6 +906,57 @@ impl Agent {
         })
     }
 
+    /// Words of this agent's [`PolicyWeights::to_flat`] blob.
+    pub fn flat_len(&self) -> usize {
+        FlatHeader::LEN + self.blob_nets().map(|m| m.dims().len()).sum::<usize>()
+    }
+
+    /// `self.weights()?.to_flat()` written straight into `out`, the learner's loaned
+    /// shared-memory sample: no snapshot, no allocation, one copy of the parameters.
+    pub fn write_flat(&self, out: &mut [MaybeUninit<f32>]) -> Result<(), Error> {
+        if out.len() != self.flat_len() {
+            return Err(Error::Input(format!(
+                "weights blob: room for {} words, the networks have {}",
+                out.len(),
+                self.flat_len()
+            )));
+        }
+        let v = self.counters.updates;
+        let n = &self.nets;
+        let header = FlatHeader {
+            version: v,
+            critics: n.critics.len(),
+            has_grip: n.grip.is_some(),
+            has_bc: n.bc.is_some(),
+        }
+        .words();
+        let mut at = 0;
+        let mut put = |src: &[f32]| {
+            let dst = &mut out[at..at + src.len()];
+            // SAFETY: `dst` has exactly `src.len()` elements and MaybeUninit<f32> has
+            // f32's layout; the two slices cannot overlap (one is borrowed mutably).
+            unsafe {
+                std::ptr::copy_nonoverlapping(src.as_ptr(), dst.as_mut_ptr().cast(), src.len())
+            };
+            at += src.len();
+        };
+        put(&header);
+        for m in self.blob_nets() {
+            m.with_theta(&mut put)?;
+        }
+        debug_assert_eq!(at, out.len());
+        Ok(())
+    }
+
+    /// The networks of the weights blob, in its order (actor, critics, grip, bc).
+    fn blob_nets(&self) -> impl Iterator<Item = &Mlp> {
+        let n = &self.nets;
+        std::iter::once(&n.actor)
+            .chain(&n.critics)
+            .chain(&n.grip)
+            .chain(&n.bc)
+    }
+
     /// Acts with the current weights (refreshing the cached [`Policy`] after updates).
     pub fn act(&mut self, obs: &[f32], mode: Mode) -> Result<Decision, Error> {
         if self.policy.is_none() {
@@ -1136,6 +1189,17 @@ impl FlatHeader {
     /// Words before the first network's parameters.
     const LEN: usize = 5;
 
+    /// `[version_lo, version_hi, n_critics, has_grip, has_bc]` as f32 bit patterns.
+    fn words(&self) -> [f32; Self::LEN] {
+        [
+            f32::from_bits(self.version as u32),
+            f32::from_bits((self.version >> 32) as u32),
+            f32::from_bits(self.critics as u32),
+            f32::from_bits(self.has_grip as u32),
+            f32::from_bits(self.has_bc as u32),
+        ]
+    }
+
     fn parse(v: &[f32]) -> Result<Self, Error> {
         if v.len() < Self::LEN {
             return Err(Error::Input("policy weights: too short".into()));
@@ -1155,13 +1219,14 @@ impl PolicyWeights {
     /// network's `theta` in the order actor, critics, grip, bc. Dimensions are not stored:
     /// both sides build them from the same config.
     pub fn to_flat(&self) -> Vec<f32> {
-        let mut v = vec![
-            f32::from_bits(self.version as u32),
-            f32::from_bits((self.version >> 32) as u32),
-            f32::from_bits(self.critics.len() as u32),
-            f32::from_bits(self.grip.is_some() as u32),
-            f32::from_bits(self.bc.is_some() as u32),
-        ];
+        let mut v = FlatHeader {
+            version: self.version,
+            critics: self.critics.len(),
+            has_grip: self.grip.is_some(),
+            has_bc: self.bc.is_some(),
+        }
+        .words()
+        .to_vec();
         v.extend_from_slice(&self.actor.theta);
         for c in &self.critics {
             v.extend_from_slice(&c.theta);

@@ -149,6 +149,12 @@ impl Mlp {
     pub fn snapshot(&self) -> Result<MlpWeights, Error> {
         MlpWeights::from_theta(self.dims, self.theta.as_tensor().to_vec1::<f32>()?)
     }
+
+    /// Runs `f` on the parameters where they are (no copy): the learner writes them
+    /// straight into its shared-memory weights sample.
+    pub fn with_theta<T>(&self, f: impl FnOnce(&[f32]) -> T) -> Result<T, Error> {
+        Ok(with_data(self.theta.as_tensor(), |s| Ok(f(s)))?)
+    }
 }
 
 /// Inference-only copy of an [`Mlp`]: what the learner publishes and the actor runs.

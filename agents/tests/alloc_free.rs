@@ -135,3 +135,32 @@ fn a_weight_swap_allocates_nothing_and_explores_as_a_fresh_policy() {
         }
     }
 }
+
+#[test]
+fn the_learner_writes_its_blob_in_place_without_allocating() {
+    counting::check();
+    // Every shape of blob: GAINS (gripper critic), IBRL (a BC network too), AWAC.
+    for method in [Method::Gains, Method::Ibrl, Method::Awac] {
+        let cfg = config(method, Precision::Int8);
+        let agent = Agent::new(&cfg).unwrap();
+        let want = agent.weights().unwrap().to_flat();
+        assert_eq!(agent.flat_len(), want.len());
+        // Poisoned, so a word left unwritten shows (NaN never equals).
+        let mut out = vec![std::mem::MaybeUninit::new(f32::NAN); want.len()];
+        let n = counting::during(|| agent.write_flat(&mut out).unwrap());
+        assert_eq!(n, 0, "{method:?}: {n} allocations writing the blob");
+        // SAFETY: every element was initialised above (and overwritten by write_flat).
+        let got: Vec<u32> = out
+            .iter()
+            .map(|w| unsafe { w.assume_init() }.to_bits())
+            .collect();
+        let want: Vec<u32> = want.iter().map(|w| w.to_bits()).collect();
+        assert!(
+            got == want,
+            "{method:?}: the in-place blob differs from to_flat"
+        );
+        // A slice of the wrong size is refused, not half written.
+        let mut short = vec![std::mem::MaybeUninit::new(0.0f32); want.len() - 1];
+        assert!(agent.write_flat(&mut short).is_err());
+    }
+}

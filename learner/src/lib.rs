@@ -5,6 +5,7 @@
 //! checkpoint.
 
 use std::io::Write;
+use std::mem::MaybeUninit;
 use std::time::{Duration, Instant};
 
 use agents::{Learner, Transition};
@@ -16,20 +17,41 @@ use shm_schema::{Channel, Role, TransitionMsg, now_ns};
 /// Updates done between two drains of the transition queue.
 const UPDATES_PER_DRAIN: u64 = 4;
 
-/// The weights blob: the observation normalisation (`obs_dim` shifts, then `obs_dim`
-/// scales; identity before it is fitted), then `PolicyWeights::to_flat`.
-pub fn weights_blob(learner: &Learner) -> Result<Vec<f32>> {
+/// Words of [`write_weights_blob`]'s blob.
+pub fn weights_blob_len(learner: &Learner) -> usize {
+    2 * learner.agent.config().obs_dim + learner.agent.flat_len()
+}
+
+/// The weights blob, written into `out` (the loaned shared-memory sample) with no copy in
+/// between: the observation normalisation (`obs_dim` shifts, then `obs_dim` scales;
+/// identity before it is fitted), then `PolicyWeights::to_flat`.
+pub fn write_weights_blob(learner: &Learner, out: &mut [MaybeUninit<f32>]) -> Result<()> {
     let cfg = learner.agent.config();
     let n = cfg.obs_dim;
-    let mut v = Vec::with_capacity(2 * n + 1024);
-    if cfg.obs_scale.is_empty() {
-        v.extend(std::iter::repeat_n(0.0, n));
-        v.extend(std::iter::repeat_n(1.0, n));
-    } else {
-        v.extend_from_slice(&cfg.obs_shift);
-        v.extend_from_slice(&cfg.obs_scale);
+    anyhow::ensure!(
+        out.len() == weights_blob_len(learner),
+        "weights blob: room for {} words, {} needed",
+        out.len(),
+        weights_blob_len(learner)
+    );
+    let (norm, flat) = out.split_at_mut(2 * n);
+    let (shift, scale) = norm.split_at_mut(n);
+    let fitted = !cfg.obs_scale.is_empty();
+    for (i, (m, s)) in shift.iter_mut().zip(scale.iter_mut()).enumerate() {
+        m.write(if fitted { cfg.obs_shift[i] } else { 0.0 });
+        s.write(if fitted { cfg.obs_scale[i] } else { 1.0 });
     }
-    v.extend(learner.agent.weights()?.to_flat());
+    learner.agent.write_flat(flat)?;
+    Ok(())
+}
+
+/// [`write_weights_blob`] into a new vector (tests, tools).
+pub fn weights_blob(learner: &Learner) -> Result<Vec<f32>> {
+    let mut v = vec![0.0f32; weights_blob_len(learner)];
+    // SAFETY: an initialised f32 slice viewed as MaybeUninit<f32> (same layout); only f32
+    // values are written through it.
+    let out = unsafe { &mut *(v.as_mut_slice() as *mut [f32] as *mut [MaybeUninit<f32>]) };
+    write_weights_blob(learner, out)?;
     Ok(v)
 }
 
@@ -109,21 +131,26 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
         )?;
     }
 
+    // Zero-copy publish: the parameters go from the learner's tensors straight into the
+    // loaned sample (before, a snapshot, a flat vector and a copy into the loan: three
+    // 1.26 MB allocations and copies per publish, the last after the timestamp).
     let publish = |learner: &Learner| -> Result<()> {
-        let flat = weights_blob(learner)?;
+        let len = weights_blob_len(learner);
         let mut s = weights
-            .loan_slice_uninit(flat.len())
+            .loan_slice_uninit(len)
             .map_err(|e| anyhow::anyhow!("loaning the weights blob: {e:?}"))?;
+        write_weights_blob(learner, s.payload_mut())?;
+        // SAFETY: write_weights_blob wrote every word of the payload (it checks the length).
+        let mut s = unsafe { s.assume_init() };
         let c = learner.agent.counters();
         *s.user_header_mut() = shm_schema::WeightsHeader {
             run: ctx.cfg.run.run_id,
             version: c.updates,
             env_steps: c.env_steps,
             publish_ns: now_ns(),
-            len: flat.len() as u64,
+            len: len as u64,
         };
-        s.write_from_slice(&flat)
-            .send()
+        s.send()
             .map_err(|e| anyhow::anyhow!("publishing weights: {e:?}"))?;
         let _ = actor_wake.notify();
         Ok(())
@@ -264,4 +291,45 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
         "learner stopped"
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_blob_is_the_normalisation_then_the_agents_flat_weights() {
+        let dir = std::env::temp_dir().join(format!("gains-learner-blob-{}", std::process::id()));
+        let fitted = agents::AgentConfig {
+            obs_shift: (0..18).map(|i| i as f32 * 0.1).collect(),
+            obs_scale: (0..18).map(|i| 1.0 + i as f32).collect(),
+            online_capacity: 1024,
+            intervention_capacity: 1024,
+            ..Default::default()
+        };
+        let raw = agents::AgentConfig {
+            obs_shift: Vec::new(),
+            obs_scale: Vec::new(),
+            ..fitted.clone()
+        };
+        for (cfg, shift, scale) in [
+            (&fitted, fitted.obs_shift.clone(), fitted.obs_scale.clone()),
+            (&raw, vec![0.0; 18], vec![1.0; 18]),
+        ] {
+            let _ = std::fs::remove_dir_all(&dir);
+            let learner = Learner::open(&dir, cfg).unwrap();
+            let blob = weights_blob(&learner).unwrap();
+            let mut want = shift;
+            want.extend(scale);
+            want.extend(learner.agent.weights().unwrap().to_flat());
+            assert_eq!(blob.len(), weights_blob_len(&learner));
+            assert!(
+                blob.iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits())
+            );
+            assert_eq!(blob.len(), want.len());
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }
