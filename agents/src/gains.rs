@@ -1237,14 +1237,6 @@ impl PolicyWeights {
         v
     }
 
-    /// Each network's parameters in the blob's order (actor, critics, grip, bc).
-    fn thetas_mut(&mut self) -> impl Iterator<Item = &mut Vec<f32>> {
-        std::iter::once(&mut self.actor.theta)
-            .chain(self.critics.iter_mut().map(|c| &mut c.theta))
-            .chain(self.grip.iter_mut().map(|g| &mut g.theta))
-            .chain(self.bc.iter_mut().map(|b| &mut b.theta))
-    }
-
     /// Inverse of [`PolicyWeights::to_flat`] for an agent built from `cfg`.
     pub fn from_flat(cfg: &AgentConfig, v: &[f32]) -> Result<Self, Error> {
         let bad = |m: &str| Error::Input(format!("policy weights: {m}"));
@@ -1447,18 +1439,29 @@ impl Policy {
         Ok(p)
     }
 
-    /// Rebuilds the reduced-precision copies of the hidden layers after the weights changed.
-    fn repack(&mut self) {
-        let p = self.precision;
-        // Critics score candidates only under pessimistic exploration.
-        let critics = if self.selection == Selection::Pessimistic {
-            p
+    /// Precision of the critics' hidden layers: they score candidates only under
+    /// pessimistic exploration.
+    fn critics_precision(&self) -> Precision {
+        if self.selection == Selection::Pessimistic {
+            self.precision
         } else {
             Precision::F32
-        };
+        }
+    }
+
+    /// Rebuilds the reduced-precision copies of the hidden layers after the weights changed.
+    fn repack(&mut self) {
+        let critics = self.critics_precision();
         for (c, h) in self.w.critics.iter().zip(&mut self.critics_hidden) {
             c.hidden_copy(critics, h);
         }
+        self.repack_actor_and_grip();
+    }
+
+    /// The actor's and the gripper critic's copies (the deterministic policy also runs
+    /// their f32 weights, so those are always kept).
+    fn repack_actor_and_grip(&mut self) {
+        let p = self.precision;
         self.w.actor.hidden_copy(p, &mut self.actor_hidden);
         match &self.w.grip {
             Some(g) => g.hidden_copy(p, &mut self.grip_hidden),
@@ -1497,16 +1500,40 @@ impl Policy {
     /// Copies a blob in [`PolicyWeights::to_flat`]'s layout into this policy's weights in
     /// place: no allocation, so an actor swaps versions at a step boundary for the cost of
     /// one copy. The networks must have this policy's shapes.
+    ///
+    /// The critics' hidden layers are packed straight from `v`; where that copy is the one
+    /// the scores run (int8 / bf16 under pessimistic exploration) their f32 weights are
+    /// not copied at all, since nothing reads them: 0.5 MB of the 1.26 MB Pick-Cube blob
+    /// less to move per swap.
     pub fn load_flat(&mut self, v: &[f32]) -> Result<(), Error> {
         let version = self.check_flat(v)?;
+        let critics_p = self.critics_precision();
+        let w = &mut self.w;
         let mut at = FlatHeader::LEN;
-        for p in self.w.thetas_mut() {
-            let n = p.len();
-            p.copy_from_slice(&v[at..at + n]);
+        let mut take = |n: usize| {
+            let src = &v[at..at + n];
             at += n;
+            src
+        };
+        let n = w.actor.theta.len();
+        w.actor.theta.copy_from_slice(take(n));
+        for (c, h) in w.critics.iter_mut().zip(&mut self.critics_hidden) {
+            let src = take(c.theta.len());
+            MlpWeights::hidden_copy_of(c.dims, src, critics_p, h);
+            if h.is_reduced() {
+                let w1 = c.dims.segments()[2].1.clone();
+                c.theta[..w1.start].copy_from_slice(&src[..w1.start]);
+                c.theta[w1.end..].copy_from_slice(&src[w1.end..]);
+            } else {
+                c.theta.copy_from_slice(src);
+            }
         }
-        self.w.version = version;
-        self.repack();
+        for n in w.grip.iter_mut().chain(w.bc.iter_mut()) {
+            let len = n.theta.len();
+            n.theta.copy_from_slice(take(len));
+        }
+        w.version = version;
+        self.repack_actor_and_grip();
         Ok(())
     }
 

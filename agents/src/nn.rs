@@ -185,8 +185,13 @@ impl MlpWeights {
     /// The hidden 256 x 256 layer in `precision` for [`MlpWeights::forward_with`] (reusing
     /// `out`'s buffers): f32 where the CPU lacks the instructions.
     pub fn hidden_copy(&self, precision: Precision, out: &mut HiddenCopy) {
-        let d = self.dims;
-        let w = &self.theta[d.segments()[2].1.clone()];
+        Self::hidden_copy_of(self.dims, &self.theta, precision, out);
+    }
+
+    /// [`MlpWeights::hidden_copy`] of the parameters `theta` of a network of shape `d`
+    /// (a policy packs straight from a received weights blob).
+    pub fn hidden_copy_of(d: MlpDims, theta: &[f32], precision: Precision, out: &mut HiddenCopy) {
+        let w = &theta[d.segments()[2].1.clone()];
         // The previous copy's buffers, when of the same kind, are reused.
         *out = match (precision, std::mem::take(out)) {
             (Precision::Int8, old) if crate::smalli8::has_vnni() => {
@@ -329,6 +334,13 @@ pub enum HiddenCopy {
     F32,
     Bf16(Vec<u32>),
     Int8(crate::smalli8::PackedI8),
+}
+
+impl HiddenCopy {
+    /// Whether forwards run this copy instead of the f32 hidden weights.
+    pub fn is_reduced(&self) -> bool {
+        !matches!(self, HiddenCopy::F32)
+    }
 }
 
 /// `dst[m, n] (+)= a[m, k] @ b[k, n]` with `a`, `b` given as (row stride, column stride) so
