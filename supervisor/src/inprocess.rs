@@ -168,7 +168,7 @@ pub fn agent_config_for(
     // Not in the paper's table (SAC's, TQC's and HIL-SERL's 0.005 is the agent's default):
     // the sparse +10 reaches an episode's first steps through the target critics, one
     // Polyak lag (~1 / tau updates) per step back. With 0.01, Pick-Cube under the
-    // inconsistent operator: nine seeds 80 % at 4k, 90 % at 5k (100 trials each) against six
+    // inconsistent operator: twelve seeds 82 % at 4k, 90 % at 5k (100 trials each) against six
     // seeds 48 % and 83.5 % with 0.005 (README, "Polyak rate").
     cfg.polyak_tau = 0.01;
     cfg.online_capacity = 200_000;
