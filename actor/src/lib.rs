@@ -115,7 +115,7 @@ impl Actor {
 
     /// New weights: swapped in now, or staged until the episode ends.
     /// `blob` = normalisation (`obs_dim` shifts, `obs_dim` scales), then the flat weights
-    /// (see `learner::weights_blob`).
+    /// (see `learner::write_weights_blob`).
     pub fn offer_weights(&mut self, blob: &[f32], swap: WeightSwap) -> Result<()> {
         let n = self.cfg.obs_dim;
         if blob.len() < 2 * n {

@@ -45,16 +45,6 @@ pub fn write_weights_blob(learner: &Learner, out: &mut [MaybeUninit<f32>]) -> Re
     Ok(())
 }
 
-/// [`write_weights_blob`] into a new vector (tests, tools).
-pub fn weights_blob(learner: &Learner) -> Result<Vec<f32>> {
-    let mut v = vec![0.0f32; weights_blob_len(learner)];
-    // SAFETY: an initialised f32 slice viewed as MaybeUninit<f32> (same layout); only f32
-    // values are written through it.
-    let out = unsafe { &mut *(v.as_mut_slice() as *mut [f32] as *mut [MaybeUninit<f32>]) };
-    write_weights_blob(learner, out)?;
-    Ok(v)
-}
-
 /// Writes the fitted normalisation into `[agent]` of the run's config.toml (atomically), so
 /// restarted processes and `gains eval` use it too.
 fn persist_normalisation(ctx: &RoleCtx, learner: &Learner) -> Result<()> {
@@ -318,7 +308,11 @@ mod tests {
         ] {
             let _ = std::fs::remove_dir_all(&dir);
             let learner = Learner::open(&dir, cfg).unwrap();
-            let blob = weights_blob(&learner).unwrap();
+            // Poisoned, so a word left unwritten shows (NaN never equals).
+            let mut out = vec![MaybeUninit::new(f32::NAN); weights_blob_len(&learner)];
+            write_weights_blob(&learner, &mut out).unwrap();
+            // SAFETY: every element was initialised above.
+            let blob: Vec<f32> = out.iter().map(|w| unsafe { w.assume_init() }).collect();
             let mut want = shift;
             want.extend(scale);
             want.extend(learner.agent.weights().unwrap().to_flat());
