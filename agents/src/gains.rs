@@ -165,6 +165,15 @@ pub struct Counters {
     pub env_steps: u64,
 }
 
+/// [`Agent::critic_readout`]: the critics' view of one action.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CriticReadout {
+    /// The actor's Q: `min_m mean_k z_k^m`.
+    pub q: f32,
+    /// Pessimistic exploration's score: `min_m` of the mean of the atoms with tau <= tau_th.
+    pub lower_tail: f32,
+}
+
 /// Losses and diagnostics of one update.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct UpdateStats {
@@ -885,6 +894,46 @@ impl Agent {
     // -----------------------------------------------------------------------------------------
     // Decisions
     // -----------------------------------------------------------------------------------------
+
+    /// What the critics make of `act` (continuous part, `act_dim`) in the raw observation
+    /// `obs`, for diagnosis (`gains eval --trace`): the actor's Q (Eq. actor loss: the
+    /// minimum over critics of the atoms' mean) and the pessimistic score (the minimum over
+    /// critics of the mean of the atoms with tau <= tau_th). Scalar critics: both are the
+    /// minimum over the critics.
+    pub fn critic_readout(&self, obs: &[f32], act: &[f32]) -> Result<CriticReadout, Error> {
+        let (o, a) = (self.cfg.obs_dim, self.cfg.act_dim);
+        if obs.len() != o || act.len() != a {
+            return Err(Error::Input(format!(
+                "critic readout: obs {} / act {} for obs_dim {o} / act_dim {a}",
+                obs.len(),
+                act.len()
+            )));
+        }
+        if self.nets.critics.is_empty() {
+            return Err(Error::Config("method has no critics".into()));
+        }
+        let mut s = Vec::with_capacity(o);
+        self.cfg.normalize_obs(obs, &mut s);
+        let s = Tensor::from_vec(s, (1, o), &Device::Cpu)?;
+        let a_t = Tensor::from_slice(act, (1, a), &Device::Cpu)?;
+        let z = critic_atoms(&self.nets.critics, &s, &a_t)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        let k = self.cfg.atoms();
+        let lower = if self.cfg.distributional() {
+            self.cfg.lower_tail_atoms()
+        } else {
+            k
+        };
+        let (mut q, mut lo) = (f32::INFINITY, f32::INFINITY);
+        for c in z.chunks_exact(k) {
+            let mut sorted = c.to_vec();
+            sorted.sort_by(f32::total_cmp);
+            q = q.min(c.iter().sum::<f32>() / k as f32);
+            lo = lo.min(sorted[..lower].iter().sum::<f32>() / lower as f32);
+        }
+        Ok(CriticReadout { q, lower_tail: lo })
+    }
 
     /// The inference copy of the current weights (what the learner publishes).
     pub fn policy(&self) -> Result<Policy, Error> {

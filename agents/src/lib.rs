@@ -44,7 +44,9 @@ use std::path::PathBuf;
 
 pub use buffer::{Batch, ReplayBuffers, Transition, flags};
 pub use config::{AgentConfig, Method};
-pub use gains::{Agent, Counters, Decision, Mode, Policy, PolicyWeights, UpdateStats};
+pub use gains::{
+    Agent, Counters, CriticReadout, Decision, Mode, Policy, PolicyWeights, UpdateStats,
+};
 pub use learner::Learner;
 
 #[derive(Debug, thiserror::Error)]

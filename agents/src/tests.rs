@@ -298,6 +298,47 @@ fn pessimistic_score_prefers_the_better_lower_tail() {
 }
 
 #[test]
+fn the_critic_readout_is_the_actors_q_and_the_policys_score() {
+    let cfg = AgentConfig {
+        explore_precision: crate::nn::Precision::F32,
+        ..small(Method::Gains)
+    };
+    let mut agent = Agent::new(&cfg).unwrap();
+    // Normalisation on: the readout takes raw observations, as the policy does.
+    let (o, a) = (cfg.obs_dim, cfg.act_dim);
+    let shift: Vec<f32> = (0..o).map(|i| 0.1 * i as f32).collect();
+    agent
+        .set_obs_normalization(shift.clone(), vec![2.0; o])
+        .unwrap();
+    agent.update(&batch(&cfg, 3)).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let mut obs = vec![0.0f32; o];
+    normal_fill(&mut rng, &mut obs);
+    let n = 6;
+    let acts: Vec<f32> = (0..n * a).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let mut policy = agent.policy().unwrap();
+    let scores = policy.score_among(&obs, &acts).unwrap().to_vec();
+    let nobs: Vec<f32> = obs.iter().zip(&shift).map(|(x, m)| (x - m) * 2.0).collect();
+    let s = Tensor::from_vec(nobs.repeat(n), (n, o), &Device::Cpu).unwrap();
+    let at = Tensor::from_vec(acts.clone(), (n, a), &Device::Cpu).unwrap();
+    let q = agent.q_min(&s, &at).unwrap().to_vec1::<f32>().unwrap();
+    for (i, act) in acts.chunks_exact(a).enumerate() {
+        let r = agent.critic_readout(&obs, act).unwrap();
+        assert!((r.q - q[i]).abs() < 1e-4, "{i}: {} vs {}", r.q, q[i]);
+        assert!(
+            (r.lower_tail - scores[i]).abs() < 1e-4,
+            "{i}: {r:?} vs {}",
+            scores[i]
+        );
+        assert!(r.lower_tail <= r.q);
+    }
+    assert!(matches!(
+        agent.critic_readout(&obs[1..], &acts[..a]),
+        Err(Error::Input(_))
+    ));
+}
+
+#[test]
 fn a_policy_refuses_weights_that_do_not_fit_its_config() {
     use crate::Policy;
     let cfg = small(Method::Gains);

@@ -202,6 +202,13 @@ pub struct EvalReport {
     pub violation_rate: f64,
     pub mean_episode_len: f64,
     pub trials: u32,
+    /// The critics' estimate (the actor's Q) of each episode's first action, averaged over
+    /// the trials; `None` for a method without critics.
+    pub q_start: Option<f64>,
+    /// What those first actions earned: the discounted return of the paper's reward (+R on
+    /// success, -1 on a violation, gamma of the agent), averaged over the trials.
+    /// `q_start - return_start` is the critics' estimation bias on the policy's own states.
+    pub return_start: f64,
     /// Every episode (`gains eval --episodes`); not part of the JSON report.
     #[serde(skip)]
     pub episodes: Vec<EpisodeTrace>,
@@ -352,17 +359,40 @@ struct EvalSetup {
 }
 
 /// The header of `gains eval --trace`: one row per control step, the observation the policy
-/// saw (fields as the task names them, `p_tcp.0` ..), the action the env got, the dense
-/// progress after the step and, on an episode's last step, how it ended.
+/// saw (fields as the task names them, `p_tcp.0` ..), the action the env got, the action the
+/// task's expert would have taken there (`e.*`), what the critics make of both (`q.*`: the
+/// actor's Q; `lo.*`: the pessimistic lower-tail score; empty for a method without critics),
+/// the dense progress after the step and, on an episode's last step, how it ended.
 fn trace_header(spec: &simhost::task::TaskSpec) -> String {
     let mut cols = vec!["episode".to_string(), "step".to_string()];
     for f in spec.obs {
         cols.extend((0..f.dim).map(|i| format!("{}.{i}", f.name)));
     }
-    cols.extend(spec.action.continuous.iter().map(|c| format!("a.{c}")));
-    cols.extend(spec.action.discrete.map(|d| format!("a.{d}")));
-    cols.extend(["progress".to_string(), "end".to_string()]);
+    for p in ["a", "e"] {
+        cols.extend(spec.action.continuous.iter().map(|c| format!("{p}.{c}")));
+        cols.extend(spec.action.discrete.map(|d| format!("{p}.{d}")));
+    }
+    for c in ["q.pi", "q.expert", "lo.pi", "lo.expert", "progress", "end"] {
+        cols.push(c.to_string());
+    }
     cols.join(",")
+}
+
+/// `q.pi, q.expert, lo.pi, lo.expert` of a trace row (empty without critics).
+fn trace_critics(
+    w: &mut dyn Write,
+    agent: &Agent,
+    obs: &[f32],
+    action: &[f32],
+    expert: &[f32],
+) -> Result<()> {
+    let a = agent.config().act_dim;
+    let read = |act: &[f32]| agent.critic_readout(obs, &act[..a.min(act.len())]).ok();
+    match (read(action), read(expert)) {
+        (Some(p), Some(e)) => write!(w, ",{},{},{},{}", p.q, e.q, p.lower_tail, e.lower_tail)?,
+        _ => write!(w, ",,,,")?,
+    }
+    Ok(())
 }
 
 fn evaluate_with(
@@ -377,21 +407,36 @@ fn evaluate_with(
     cfg.disturb = setup.disturb;
     let mut env = Env::new(cfg)?;
     let mut action = vec![0.0f32; env.spec().action.dim()];
+    let mut expert = action.clone();
     let mut episodes = Vec::with_capacity(setup.trials as usize);
     let n_cont = env.spec().action.continuous.len();
     if let Some(w) = trace.as_mut() {
         writeln!(w, "{}", trace_header(env.spec()))?;
     }
+    let gamma = f64::from(agent.config().gamma);
+    let act_dim = agent.config().act_dim;
+    let (mut q_sum, mut q_ok, mut ret_sum) = (0.0f64, true, 0.0f64);
     for episode in 0..setup.trials {
         let mut obs = env.reset().to_vec();
         policy.new_episode();
         let (mut max_dense, mut changes, mut last_grip) = (f32::MIN, 0u32, None);
+        let (mut ret, mut disc) = (0.0f64, 1.0f64);
         loop {
             let d = policy.act(&obs, setup.mode)?;
             to_env_action(&d, &mut action);
+            if ret == 0.0 && disc == 1.0 {
+                match agent.critic_readout(&obs, &action[..act_dim.min(action.len())]) {
+                    Ok(r) => q_sum += f64::from(r.q),
+                    Err(_) => q_ok = false,
+                }
+            }
             if let Some(&g) = action.get(n_cont) {
                 changes += u32::from(last_grip.is_some_and(|l| l != g));
                 last_grip = Some(g);
+            }
+            if trace.is_some() {
+                // The expert decides from the current state alone (no side effects).
+                env.expert_action(&mut expert);
             }
             let o = env.step(&action)?;
             if let Some(w) = trace.as_mut() {
@@ -401,14 +446,19 @@ fn evaluate_with(
                     ""
                 };
                 write!(w, "{episode},{}", o.step.saturating_sub(1))?;
-                for v in obs.iter().chain(&action) {
+                for v in obs.iter().chain(&action).chain(&expert) {
                     write!(w, ",{v}")?;
                 }
+                trace_critics(&mut **w, agent, &obs, &action, &expert)?;
                 writeln!(w, ",{},{end}", o.dense_reward)?;
             }
             obs.copy_from_slice(env.obs());
             max_dense = max_dense.max(o.dense_reward);
+            // The sparse env already pays -1 for a violation.
+            ret += disc * f64::from(o.reward);
+            disc *= gamma;
             if o.terminated || o.truncated {
+                ret_sum += ret;
                 episodes.push(EpisodeTrace {
                     len: o.step,
                     success: o.success,
@@ -431,6 +481,8 @@ fn evaluate_with(
         violation_rate: share(|e| e.violation.is_some()),
         mean_episode_len: episodes.iter().map(|e| f64::from(e.len)).sum::<f64>() / n,
         trials: setup.trials,
+        q_start: q_ok.then_some(q_sum / n),
+        return_start: ret_sum / n,
         episodes,
     })
 }

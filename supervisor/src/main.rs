@@ -61,7 +61,8 @@ struct EvalArgs {
     #[arg(long)]
     explore: bool,
     /// Write every control step to this CSV (episode, step, the observation by field, the
-    /// action, progress, how the episode ended): where and how a policy fails, step by step.
+    /// action, the expert's action there, the critics' Q and lower-tail score of both,
+    /// progress, how the episode ended): where and how a policy fails, step by step.
     #[arg(long)]
     trace: Option<PathBuf>,
     #[arg(long)]
@@ -642,11 +643,12 @@ fn train(a: TrainArgs) -> Result<()> {
             None,
         )?;
         println!(
-            "evaluation ({} trials, deterministic, no intervention): success {:.1} %, violations {:.1} %, mean episode length {:.1}",
+            "evaluation ({} trials, deterministic, no intervention): success {:.1} %, violations {:.1} %, mean episode length {:.1}{}",
             e.trials,
             100.0 * e.success_rate,
             100.0 * e.violation_rate,
-            e.mean_episode_len
+            e.mean_episode_len,
+            start_value(&e)
         );
         report["eval"] = serde_json::to_value(&e)?;
     }
@@ -663,22 +665,38 @@ fn print_curve(
     seed: u64,
 ) -> Result<Vec<(u64, inprocess::EvalReport)>> {
     let curve = inprocess::evaluate_curve(run, trials, seed)?;
-    let mut csv = String::from("env_steps,success_rate,violation_rate,mean_episode_len,trials\n");
+    let mut csv = String::from(
+        "env_steps,success_rate,violation_rate,mean_episode_len,trials,q_start,return_start\n",
+    );
     for (step, e) in &curve {
         println!(
-            "curve: {step:>6} env steps: success {:5.1} % ({} trials), violations {:4.1} %, length {:.1}",
+            "curve: {step:>6} env steps: success {:5.1} % ({} trials), violations {:4.1} %, length {:.1}{}",
             100.0 * e.success_rate,
             e.trials,
             100.0 * e.violation_rate,
-            e.mean_episode_len
+            e.mean_episode_len,
+            start_value(e)
         );
         csv += &format!(
-            "{step},{:.4},{:.4},{:.2},{}\n",
-            e.success_rate, e.violation_rate, e.mean_episode_len, e.trials
+            "{step},{:.4},{:.4},{:.2},{},{},{:.3}\n",
+            e.success_rate,
+            e.violation_rate,
+            e.mean_episode_len,
+            e.trials,
+            e.q_start.map_or(String::new(), |q| format!("{q:.3}")),
+            e.return_start
         );
     }
     std::fs::write(run.join("curve.csv"), csv)?;
     Ok(curve)
+}
+
+/// `, Q at the start X vs return Y`: the critics' estimate of the first action against what
+/// it earned (empty without critics).
+fn start_value(e: &inprocess::EvalReport) -> String {
+    e.q_start.map_or(String::new(), |q| {
+        format!(", Q at the start {q:.2} vs return {:.2}", e.return_start)
+    })
 }
 
 /// The terminal's settings before a run with the keyboard operator, restored on drop.
@@ -758,14 +776,15 @@ fn eval(a: EvalArgs) -> Result<()> {
         );
     }
     println!(
-        "{}: {} trials (seed {}, disturb {}): success {:.1} %, violations {:.1} %, mean episode length {:.1}",
+        "{}: {} trials (seed {}, disturb {}): success {:.1} %, violations {:.1} %, mean episode length {:.1}{}",
         a.run.display(),
         e.trials,
         a.seed,
         a.disturb,
         100.0 * e.success_rate,
         100.0 * e.violation_rate,
-        e.mean_episode_len
+        e.mean_episode_len,
+        start_value(&e)
     );
     if a.json {
         println!("{}", serde_json::to_string(&e)?);

@@ -191,9 +191,15 @@ fn in_process_training_runs_labels_interventions_and_checkpoints() {
         assert_eq!(j["trials"], 2, "{j}");
         let rate = j["success_rate"].as_f64().unwrap();
         assert!((0.0..=1.0).contains(&rate), "{j}");
+        // The critics' estimate at the start and what the first actions earned (sparse
+        // reward: between -1 and the success reward).
+        assert!(j["q_start"].as_f64().unwrap().is_finite(), "{j}");
+        let ret = j["return_start"].as_f64().unwrap();
+        assert!((-1.0..=10.0).contains(&ret), "{j}");
     }
-    // The step-by-step trace: Pick-Cube's 29 observation and 7 action columns, one row per
-    // step, every episode ending once, in agreement with the report.
+    // The step-by-step trace: Pick-Cube's 29 observation columns, 7 action columns for the
+    // policy and 7 for the expert, the critics' readouts, one row per step, every episode
+    // ending once, in agreement with the report.
     let trace = out.join("trace.csv");
     let e = gains()
         .args(["eval", "--trials", "3", "--json", "--run"])
@@ -207,11 +213,24 @@ fn in_process_training_runs_labels_interventions_and_checkpoints() {
     let text = std::fs::read_to_string(&trace).unwrap();
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    assert_eq!(header.len(), 2 + 29 + 7 + 2, "{header:?}");
+    assert_eq!(header.len(), 2 + 29 + 7 + 7 + 4 + 2, "{header:?}");
     assert_eq!(&header[..3], &["episode", "step", "q.0"]);
     assert!(header.contains(&"p_cube.2") && header.contains(&"a.gripper"));
+    let col = |n: &str| header.iter().position(|h| *h == n).unwrap();
     let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
     assert!(rows.iter().all(|r| r.len() == header.len()));
+    for r in &rows {
+        // The expert's action is inside the action space; the critics' readouts are numbers
+        // and the lower tail is never above the mean.
+        let e: f32 = r[col("e.dx")].parse().unwrap();
+        assert!((-1.0..=1.0).contains(&e), "{r:?}");
+        let g: f32 = r[col("e.gripper")].parse().unwrap();
+        assert!(g == 0.0 || g == 1.0, "{r:?}");
+        for (q, lo) in [("q.pi", "lo.pi"), ("q.expert", "lo.expert")] {
+            let (q, lo): (f32, f32) = (r[col(q)].parse().unwrap(), r[col(lo)].parse().unwrap());
+            assert!(q.is_finite() && lo <= q + 1e-5, "{r:?}");
+        }
+    }
     let ends: Vec<&Vec<&str>> = rows
         .iter()
         .filter(|r| !r[header.len() - 1].is_empty())
