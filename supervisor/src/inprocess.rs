@@ -386,12 +386,14 @@ fn trace_critics(
     action: &[f32],
     expert: &[f32],
 ) -> Result<()> {
-    let a = agent.config().act_dim;
-    let read = |act: &[f32]| agent.critic_readout(obs, &act[..a.min(act.len())]).ok();
-    match (read(action), read(expert)) {
-        (Some(p), Some(e)) => write!(w, ",{},{},{},{}", p.q, e.q, p.lower_tail, e.lower_tail)?,
-        _ => write!(w, ",,,,")?,
+    if agent.nets().critics.is_empty() {
+        write!(w, ",,,,")?;
+        return Ok(());
     }
+    let a = agent.config().act_dim;
+    let p = agent.critic_readout(obs, &action[..a])?;
+    let e = agent.critic_readout(obs, &expert[..a])?;
+    write!(w, ",{},{},{},{}", p.q, e.q, p.lower_tail, e.lower_tail)?;
     Ok(())
 }
 
@@ -415,21 +417,25 @@ fn evaluate_with(
     }
     let gamma = f64::from(agent.config().gamma);
     let act_dim = agent.config().act_dim;
-    let (mut q_sum, mut q_ok, mut ret_sum) = (0.0f64, true, 0.0f64);
+    anyhow::ensure!(
+        act_dim <= n_cont,
+        "the run's agent drives {act_dim} continuous action components, {} has {n_cont}",
+        setup.task.name()
+    );
+    let has_critics = !agent.nets().critics.is_empty();
+    let (mut q_sum, mut ret_sum) = (0.0f64, 0.0f64);
     for episode in 0..setup.trials {
         let mut obs = env.reset().to_vec();
         policy.new_episode();
         let (mut max_dense, mut changes, mut last_grip) = (f32::MIN, 0u32, None);
-        let (mut ret, mut disc) = (0.0f64, 1.0f64);
+        let (mut ret, mut disc, mut first) = (0.0f64, 1.0f64, true);
         loop {
             let d = policy.act(&obs, setup.mode)?;
             to_env_action(&d, &mut action);
-            if ret == 0.0 && disc == 1.0 {
-                match agent.critic_readout(&obs, &action[..act_dim.min(action.len())]) {
-                    Ok(r) => q_sum += f64::from(r.q),
-                    Err(_) => q_ok = false,
-                }
+            if first && has_critics {
+                q_sum += f64::from(agent.critic_readout(&obs, &action[..act_dim])?.q);
             }
+            first = false;
             if let Some(&g) = action.get(n_cont) {
                 changes += u32::from(last_grip.is_some_and(|l| l != g));
                 last_grip = Some(g);
@@ -481,7 +487,7 @@ fn evaluate_with(
         violation_rate: share(|e| e.violation.is_some()),
         mean_episode_len: episodes.iter().map(|e| f64::from(e.len)).sum::<f64>() / n,
         trials: setup.trials,
-        q_start: q_ok.then_some(q_sum / n),
+        q_start: has_critics.then_some(q_sum / n),
         return_start: ret_sum / n,
         episodes,
     })
@@ -811,4 +817,41 @@ fn save_checkpoint(agent: &Agent, out: &Path) -> Result<()> {
     std::fs::create_dir_all(&dir)?;
     agent.save(&dir.join("latest.safetensors"))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_evaluation_reads_the_critics_start_value_and_none_without_critics() {
+        for (method, has_critics) in [(Method::Gains, true), (Method::Sirius, false)] {
+            let cfg = agent_config_for(TaskId::PickCube, Spread::Standard, method, 5).unwrap();
+            let agent = Agent::new(&cfg).unwrap();
+            let setup = EvalSetup {
+                task: TaskId::PickCube,
+                spread: Spread::Standard,
+                seed: 5,
+                trials: 2,
+                disturb: false,
+                mode: Mode::Eval,
+            };
+            let mut trace = Vec::new();
+            let e = evaluate_with(&agent, &setup, Some(&mut trace)).unwrap();
+            assert_eq!(e.q_start.is_some(), has_critics, "{method:?}");
+            // An untrained policy on the sparse reward: no success, so the return is 0 or a
+            // violation's discounted -1.
+            assert!((-1.0..=0.0).contains(&e.return_start), "{}", e.return_start);
+            // The trace's first step carries the same Q as the report (one trial's worth).
+            let text = String::from_utf8(trace).unwrap();
+            let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+            let q_col = header.iter().position(|h| *h == "q.pi").unwrap();
+            let first: Vec<&str> = text.lines().nth(1).unwrap().split(',').collect();
+            assert_eq!(
+                first[q_col].is_empty(),
+                !has_critics,
+                "{method:?}: {first:?}"
+            );
+        }
+    }
 }
