@@ -207,7 +207,8 @@ pub struct EvalReport {
     pub q_start: Option<f64>,
     /// What those first actions earned: the discounted return of the paper's reward (+R on
     /// success, -1 on a violation, gamma of the agent), averaged over the trials.
-    /// `q_start - return_start` is the critics' estimation bias on the policy's own states.
+    /// `q_start - return_start` is the critics' estimation bias on the policy's own states
+    /// (for runs trained on the sparse reward; a dense-reward critic values another return).
     pub return_start: f64,
     /// Every episode (`gains eval --episodes`); not part of the JSON report.
     #[serde(skip)]
@@ -842,7 +843,7 @@ mod tests {
             // An untrained policy on the sparse reward: no success, so the return is 0 or a
             // violation's discounted -1.
             assert!((-1.0..=0.0).contains(&e.return_start), "{}", e.return_start);
-            // The trace's first step carries the same Q as the report (one trial's worth).
+            // The trace's critic columns are filled exactly when the method has critics.
             let text = String::from_utf8(trace).unwrap();
             let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
             let q_col = header.iter().position(|h| *h == "q.pi").unwrap();
