@@ -172,6 +172,12 @@ pub struct CriticReadout {
     pub q: f32,
     /// Pessimistic exploration's score: `min_m` of the mean of the atoms with tau <= tau_th.
     pub lower_tail: f32,
+    /// The critics' average, `(1/M) sum_m mean_k z_k^m`.
+    pub mean: f32,
+    /// What a Bellman target takes of this action: the mean of the pooled atoms left after
+    /// truncation (Eq. tqc_Q; the lowest `M*K - d`), the minimum over the critics for scalar
+    /// ones (clipped double Q). `mean - target` is the pessimism one backup adds.
+    pub target: f32,
 }
 
 /// Losses and diagnostics of one update.
@@ -925,14 +931,29 @@ impl Agent {
         } else {
             k
         };
-        let (mut q, mut lo) = (f32::INFINITY, f32::INFINITY);
+        let (mut q, mut lo, mut sum) = (f32::INFINITY, f32::INFINITY, 0.0f32);
         for c in z.chunks_exact(k) {
             let mut sorted = c.to_vec();
             sorted.sort_by(f32::total_cmp);
-            q = q.min(c.iter().sum::<f32>() / k as f32);
+            let m = c.iter().sum::<f32>() / k as f32;
+            q = q.min(m);
+            sum += m;
             lo = lo.min(sorted[..lower].iter().sum::<f32>() / lower as f32);
         }
-        Ok(CriticReadout { q, lower_tail: lo })
+        let target = if self.cfg.distributional() {
+            let mut pool = z.clone();
+            pool.sort_by(f32::total_cmp);
+            let keep = self.cfg.kept_atoms();
+            pool[..keep].iter().sum::<f32>() / keep as f32
+        } else {
+            q
+        };
+        Ok(CriticReadout {
+            q,
+            lower_tail: lo,
+            mean: sum / self.nets.critics.len() as f32,
+            target,
+        })
     }
 
     /// The inference copy of the current weights (what the learner publishes).

@@ -331,7 +331,34 @@ fn the_critic_readout_is_the_actors_q_and_the_policys_score() {
             scores[i]
         );
         assert!(r.lower_tail <= r.q);
+        // The target's truncated pool is never above the critics' average, which is never
+        // below their minimum.
+        assert!(r.target <= r.mean + 1e-5 && r.q <= r.mean + 1e-5, "{r:?}");
     }
+    // The target pool against the truncation computed by hand from the critics' atoms.
+    let x = Tensor::cat(
+        &[&s.narrow(0, 0, 1).unwrap(), &at.narrow(0, 0, 1).unwrap()],
+        1,
+    )
+    .unwrap();
+    let mut pool: Vec<f32> = agent
+        .nets
+        .critics
+        .iter()
+        .flat_map(|c| {
+            c.forward(&x)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        })
+        .collect();
+    pool.sort_by(f32::total_cmp);
+    let keep = cfg.kept_atoms();
+    let want = pool[..keep].iter().sum::<f32>() / keep as f32;
+    let r = agent.critic_readout(&obs, &acts[..a]).unwrap();
+    assert!((r.target - want).abs() < 1e-4, "{} vs {want}", r.target);
     assert!(matches!(
         agent.critic_readout(&obs[1..], &acts[..a]),
         Err(Error::Input(_))

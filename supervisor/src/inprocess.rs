@@ -363,6 +363,8 @@ struct EvalSetup {
 /// saw (fields as the task names them, `p_tcp.0` ..), the action the env got, the action the
 /// task's expert would have taken there (`e.*`), what the critics make of both (`q.*`: the
 /// actor's Q; `lo.*`: the pessimistic lower-tail score; empty for a method without critics),
+/// the critics' average and what a Bellman target takes of the policy's action (`avg.pi`,
+/// `tgt.pi`: their difference is one backup's pessimism),
 /// the dense progress after the step and, on an episode's last step, how it ended.
 fn trace_header(spec: &simhost::task::TaskSpec) -> String {
     let mut cols = vec!["episode".to_string(), "step".to_string()];
@@ -373,13 +375,23 @@ fn trace_header(spec: &simhost::task::TaskSpec) -> String {
         cols.extend(spec.action.continuous.iter().map(|c| format!("{p}.{c}")));
         cols.extend(spec.action.discrete.map(|d| format!("{p}.{d}")));
     }
-    for c in ["q.pi", "q.expert", "lo.pi", "lo.expert", "progress", "end"] {
+    for c in [
+        "q.pi",
+        "q.expert",
+        "lo.pi",
+        "lo.expert",
+        "avg.pi",
+        "tgt.pi",
+        "progress",
+        "end",
+    ] {
         cols.push(c.to_string());
     }
     cols.join(",")
 }
 
-/// `q.pi, q.expert, lo.pi, lo.expert` of a trace row (empty without critics).
+/// `q.pi, q.expert, lo.pi, lo.expert, avg.pi, tgt.pi` of a trace row (empty without
+/// critics).
 fn trace_critics(
     w: &mut dyn Write,
     agent: &Agent,
@@ -388,13 +400,17 @@ fn trace_critics(
     expert: &[f32],
 ) -> Result<()> {
     if agent.nets().critics.is_empty() {
-        write!(w, ",,,,")?;
+        write!(w, ",,,,,,")?;
         return Ok(());
     }
     let a = agent.config().act_dim;
     let p = agent.critic_readout(obs, &action[..a])?;
     let e = agent.critic_readout(obs, &expert[..a])?;
-    write!(w, ",{},{},{},{}", p.q, e.q, p.lower_tail, e.lower_tail)?;
+    write!(
+        w,
+        ",{},{},{},{},{},{}",
+        p.q, e.q, p.lower_tail, e.lower_tail, p.mean, p.target
+    )?;
     Ok(())
 }
 

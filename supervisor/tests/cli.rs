@@ -213,7 +213,7 @@ fn in_process_training_runs_labels_interventions_and_checkpoints() {
     let text = std::fs::read_to_string(&trace).unwrap();
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    assert_eq!(header.len(), 2 + 29 + 7 + 7 + 4 + 2, "{header:?}");
+    assert_eq!(header.len(), 2 + 29 + 7 + 7 + 6 + 2, "{header:?}");
     assert_eq!(&header[..3], &["episode", "step", "q.0"]);
     assert!(header.contains(&"p_cube.2") && header.contains(&"a.gripper"));
     let col = |n: &str| header.iter().position(|h| *h == n).unwrap();
@@ -230,6 +230,9 @@ fn in_process_training_runs_labels_interventions_and_checkpoints() {
             let (q, lo): (f32, f32) = (r[col(q)].parse().unwrap(), r[col(lo)].parse().unwrap());
             assert!(q.is_finite() && lo <= q + 1e-5, "{r:?}");
         }
+        let num = |c: &str| r[col(c)].parse::<f32>().unwrap();
+        assert!(num("tgt.pi") <= num("avg.pi") + 1e-5, "{r:?}");
+        assert!(num("q.pi") <= num("avg.pi") + 1e-5, "{r:?}");
     }
     let ends: Vec<&Vec<&str>> = rows
         .iter()
