@@ -24,7 +24,7 @@ fn main() {
         .and_then(|i| args.get(i + 1))
         .map(|v| v.parse().expect("--updates N"))
         .unwrap_or(3000);
-    let (obs_dim, act_dim, k) = (18, 3, 25);
+    let (obs_dim, act_dim) = (18, 3);
     let obs = vec![0.3f32; obs_dim];
     let mut rows = Vec::new();
     for kappa_r in [true, false] {
@@ -35,7 +35,6 @@ fn main() {
                 ..AgentConfig::default()
             };
             cfg.ablation.reward_scaled_huber = kappa_r;
-            let keep = cfg.critics * k - cfg.critics * cfg.drop_per_critic;
             let mut agent = Agent::new(&cfg).expect("agent");
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
             let mut b = Batch::default();
@@ -55,29 +54,28 @@ fn main() {
                 agent.update(&b).expect("update");
             }
             // Averaged over 50 random actions (all have the same true Q).
-            let w = agent.weights().expect("weights");
-            let mut s = Scratch::default();
             let (mut q_min, mut pool_mean, n) = (0.0f32, 0.0f32, 50);
-            let mut shown = Vec::new();
+            let mut x = obs.clone();
             for i in 0..n {
-                let mut x = obs.clone();
-                x.extend((0..act_dim).map(|_| rng.random_range(-1.0f32..1.0)));
-                let mut z = vec![0.0f32; cfg.critics * k];
-                for (c, out) in w.critics.iter().zip(z.chunks_exact_mut(k)) {
-                    c.forward(&x, 1, &mut s, out);
-                }
-                let m = z
-                    .chunks_exact(k)
-                    .map(|a| a.iter().sum::<f32>() / k as f32)
-                    .fold(f32::INFINITY, f32::min);
+                let act: Vec<f32> = (0..act_dim)
+                    .map(|_| rng.random_range(-1.0f32..1.0))
+                    .collect();
+                let r = agent.critic_readout(&obs, &act).expect("readout");
+                q_min += r.q / n as f32;
+                pool_mean += r.target / n as f32;
                 if i == 0 {
-                    shown = z[..k].to_vec();
-                    shown.sort_by(f32::total_cmp);
+                    x.extend(act);
                 }
-                z.sort_by(f32::total_cmp);
-                q_min += m / n as f32;
-                pool_mean += z[..keep].iter().sum::<f32>() / keep as f32 / n as f32;
             }
+            // The first critic's atoms at the first action, sorted.
+            let mut shown = vec![0.0f32; cfg.atoms()];
+            agent.weights().expect("weights").critics[0].forward(
+                &x,
+                1,
+                &mut Scratch::default(),
+                &mut shown,
+            );
+            shown.sort_by(f32::total_cmp);
             let kappa = if kappa_r { 10 } else { 1 };
             println!(
                 "kappa {kappa:>2}  p {p:.2}  true Q {:.2}  actor's Q {q_min:.2}  truncated pool {pool_mean:.2}  atoms {:?}",

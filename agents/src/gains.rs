@@ -926,25 +926,26 @@ impl Agent {
             .flatten_all()?
             .to_vec1::<f32>()?;
         let k = self.cfg.atoms();
-        let lower = if self.cfg.distributional() {
-            self.cfg.lower_tail_atoms()
-        } else {
-            k
-        };
         let (mut q, mut lo, mut sum) = (f32::INFINITY, f32::INFINITY, 0.0f32);
+        let mut lanes = Vec::new();
         for c in z.chunks_exact(k) {
-            let mut sorted = c.to_vec();
-            sorted.sort_by(f32::total_cmp);
             let m = c.iter().sum::<f32>() / k as f32;
             q = q.min(m);
             sum += m;
-            lo = lo.min(sorted[..lower].iter().sum::<f32>() / lower as f32);
+            // The policy's own score (one candidate row).
+            lower_tail_min(
+                c,
+                k,
+                self.cfg.lower_tail_atoms(),
+                &mut lanes,
+                std::slice::from_mut(&mut lo),
+            );
         }
         let target = if self.cfg.distributional() {
-            let mut pool = z.clone();
-            pool.sort_by(f32::total_cmp);
+            // The critic step's truncation with r = 0, no discount: the kept pool itself.
             let keep = self.cfg.kept_atoms();
-            pool[..keep].iter().sum::<f32>() / keep as f32
+            let y = truncated_targets(&z, z.len(), keep, &[0.0], &[0.0], &[0.0], 0.0, 1.0);
+            y.iter().sum::<f32>() / keep as f32
         } else {
             q
         };

@@ -390,22 +390,20 @@ fn trace_header(spec: &simhost::task::TaskSpec) -> String {
     cols.join(",")
 }
 
-/// `q.pi, q.expert, lo.pi, lo.expert, avg.pi, tgt.pi` of a trace row (empty without
-/// critics).
+/// `q.pi, q.expert, lo.pi, lo.expert, avg.pi, tgt.pi` of a trace row from the policy's
+/// readout (`None`: the method has no critics, the fields stay empty).
 fn trace_critics(
     w: &mut dyn Write,
     agent: &Agent,
+    pi: Option<agents::CriticReadout>,
     obs: &[f32],
-    action: &[f32],
     expert: &[f32],
 ) -> Result<()> {
-    if agent.nets().critics.is_empty() {
+    let Some(p) = pi else {
         write!(w, ",,,,,,")?;
         return Ok(());
-    }
-    let a = agent.config().act_dim;
-    let p = agent.critic_readout(obs, &action[..a])?;
-    let e = agent.critic_readout(obs, &expert[..a])?;
+    };
+    let e = agent.critic_readout(obs, &expert[..agent.config().act_dim])?;
     write!(
         w,
         ",{},{},{},{},{},{}",
@@ -449,8 +447,14 @@ fn evaluate_with(
         loop {
             let d = policy.act(&obs, setup.mode)?;
             to_env_action(&d, &mut action);
-            if first && has_critics {
-                q_sum += f64::from(agent.critic_readout(&obs, &action[..act_dim])?.q);
+            // The critics' view of the policy's action: for q_start, and every step of a trace.
+            let pi = if has_critics && (first || trace.is_some()) {
+                Some(agent.critic_readout(&obs, &action[..act_dim])?)
+            } else {
+                None
+            };
+            if first && let Some(r) = pi {
+                q_sum += f64::from(r.q);
             }
             first = false;
             if let Some(&g) = action.get(n_cont) {
@@ -472,7 +476,7 @@ fn evaluate_with(
                 for v in obs.iter().chain(&action).chain(&expert) {
                     write!(w, ",{v}")?;
                 }
-                trace_critics(&mut **w, agent, &obs, &action, &expert)?;
+                trace_critics(&mut **w, agent, pi, &obs, &expert)?;
                 writeln!(w, ",{},{end}", o.dense_reward)?;
             }
             obs.copy_from_slice(env.obs());
