@@ -4,6 +4,9 @@
 //! A resumed agent continues exactly where it stopped. A file that is truncated, altered, or
 //! made for another method/shape is refused with an [`Error::Checkpoint`] saying why.
 //!
+//! A checkpoint without the averaged policy's networks (`policy_average`: written before
+//! they existed, or with the average off) loads with the average set to the latest weights.
+//!
 //! The replay buffers are not copied: they already live, memory-mapped, in the run directory.
 
 use std::collections::{BTreeMap, HashMap};
@@ -57,7 +60,16 @@ fn all_mlps(a: &Agent) -> Vec<&Mlp> {
     v.extend(n.grip.iter());
     v.extend(n.grip_t.iter());
     v.extend(n.bc.iter());
+    v.extend(n.actor_avg.iter());
+    v.extend(n.grip_avg.iter());
     v
+}
+
+/// The network an averaged one starts from when a checkpoint has no average (written before
+/// `policy_average` existed, or with it at 0): `actor_avg.theta` -> `actor.theta`.
+fn average_source(name: &str) -> Option<String> {
+    let (net, rest) = name.split_once('.')?;
+    Some(format!("{}.{rest}", net.strip_suffix("_avg")?))
 }
 
 fn groups(a: &Agent) -> Vec<(&'static str, &ParamGroup)> {
@@ -218,7 +230,11 @@ impl Agent {
         let mut nets = vec![];
         for net in all_mlps(self) {
             for (name, v) in net.vars() {
-                nets.push((v.clone(), fetch(&format!("net.{name}"), v.dims())?));
+                let key = match average_source(&name) {
+                    Some(src) if !t.contains_key(&format!("net.{name}")) => src,
+                    _ => name,
+                };
+                nets.push((v.clone(), fetch(&format!("net.{key}"), v.dims())?));
             }
         }
         let mut moments = vec![];

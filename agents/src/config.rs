@@ -198,6 +198,15 @@ pub struct AgentConfig {
     pub gamma: f32,
     /// Polyak rate of the target networks.
     pub polyak_tau: f32,
+    /// Rate of the averaged policy that evaluation acts with (the deterministic policy of
+    /// `gains eval`, the training's curve and final evaluation): after every actor step the
+    /// average moves towards the actor (and, every update, the gripper critic's average
+    /// towards it) by `max(policy_average, 1 / n)` at the n-th step, i.e. a plain mean for
+    /// the first `1 / policy_average` steps, then an exponential one. Exploration and the
+    /// targets use the latest weights, so training is unchanged. 0 = evaluate the latest
+    /// weights. Weight averaging as in Nikishin et al. 2018 ("Improving stability in deep
+    /// reinforcement learning with weight averaging"); not in the paper.
+    pub policy_average: f32,
     pub init_temperature: f32,
     /// Target entropy; `None` = -act_dim / 2 (as the PyTorch peer).
     pub target_entropy: Option<f32>,
@@ -256,6 +265,7 @@ impl Default for AgentConfig {
             learning_rate: 3e-4,
             gamma: 0.97,
             polyak_tau: 0.005,
+            policy_average: 0.0,
             init_temperature: 1.0,
             target_entropy: None,
             gripper_change_penalty: 0.05,
@@ -381,11 +391,15 @@ impl AgentConfig {
             self.tau_th,
             self.intervention_fraction,
             self.gripper_epsilon,
+            self.polyak_tau,
+            self.policy_average,
         ]
         .iter()
         .any(|v| !(0.0..=1.0).contains(v))
         {
-            return bad("tau_th, intervention_fraction and gripper_epsilon must lie in [0, 1]");
+            return bad(
+                "tau_th, intervention_fraction, gripper_epsilon, polyak_tau and policy_average must lie in [0, 1]",
+            );
         }
         if self.obs_shift.len() != self.obs_scale.len()
             || !(self.obs_shift.is_empty() || self.obs_shift.len() == self.obs_dim)

@@ -8,7 +8,9 @@
 //! 2. discrete (gripper) critic step: Double DQN (Eq. ddqn_q_loss);
 //! 3. actor step: `alpha log pi - Q_min` (Eq. actor loss), `Q^m` = mean of its K atoms;
 //! 4. temperature step (SAC's automatic entropy tuning);
-//! 5. Polyak update of both target networks.
+//! 5. Polyak update of both target networks;
+//! 6. the averaged actor and gripper critic evaluation acts with (`policy_average`, not in
+//!    the paper; off by default, on in task runs).
 //!
 //! Decisions (pessimistic exploration, Eq. of the same name) run on a [`Policy`], the
 //! inference copy the learner publishes to the actor.
@@ -154,6 +156,10 @@ pub struct Nets {
     pub grip: Option<Mlp>,
     pub grip_t: Option<Mlp>,
     pub bc: Option<Mlp>,
+    /// The averaged actor and gripper critic evaluation acts with
+    /// ([`AgentConfig::policy_average`]; `None` when it is 0).
+    pub actor_avg: Option<Mlp>,
+    pub grip_avg: Option<Mlp>,
 }
 
 /// Counters a resumed run continues from.
@@ -269,6 +275,8 @@ pub struct Agent {
     pub(crate) rng: ChaCha8Rng,
     pub(crate) counters: Counters,
     policy: Option<Policy>,
+    /// The same for `Mode::Eval`: the averaged weights ([`Agent::eval_weights`]).
+    eval_policy: Option<Policy>,
     /// Tests: keep the serial update at any thread count.
     pub(crate) force_serial: bool,
 }
@@ -314,6 +322,13 @@ impl Agent {
         } else {
             None
         };
+        // Copies, not fresh draws: the init RNG's stream stays what it was without them.
+        let averaged = cfg.policy_average > 0.0;
+        let actor_avg = averaged.then(|| actor.duplicate("actor_avg")).transpose()?;
+        let grip_avg = match (&grip, averaged) {
+            (Some(g), true) => Some(g.duplicate("grip_avg")?),
+            _ => None,
+        };
         let opt_actor = ParamGroup::new(&[&actor]);
         let opt_critic = ParamGroup::new(&critics.iter().collect::<Vec<_>>());
         let opt_grip = grip.as_ref().map(|g| ParamGroup::new(&[g]));
@@ -327,6 +342,8 @@ impl Agent {
                 grip,
                 grip_t,
                 bc,
+                actor_avg,
+                grip_avg,
             },
             opt_actor,
             opt_critic,
@@ -338,6 +355,7 @@ impl Agent {
             rng,
             counters: Counters::default(),
             policy: None,
+            eval_policy: None,
             force_serial: false,
         })
     }
@@ -350,12 +368,13 @@ impl Agent {
         cfg.obs_scale = scale;
         cfg.validate()?;
         self.cfg = cfg;
-        self.policy = None;
+        self.invalidate_policy();
         Ok(())
     }
 
     pub(crate) fn invalidate_policy(&mut self) {
         self.policy = None;
+        self.eval_policy = None;
     }
 
     pub fn config(&self) -> &AgentConfig {
@@ -641,11 +660,50 @@ impl Agent {
     // The update
     // -----------------------------------------------------------------------------------------
 
-    /// One learner update on `batch` (see the module docs for the steps).
+    /// One learner update on `batch` (see the module docs for the steps), then the step of
+    /// the averaged policy ([`AgentConfig::policy_average`]).
     pub fn update(&mut self, batch: &Batch) -> Result<UpdateStats, Error> {
+        // Sirius's update always trains its policy; the others skip the actor on
+        // critic-only updates (`actor_every`).
+        let actor_step = self.cfg.method == Method::Sirius || !self.critic_only();
+        let st = self.update_networks(batch)?;
+        self.average_policy(actor_step)?;
+        Ok(st)
+    }
+
+    /// `avg <- avg + r (theta - avg)` for the actor (after an actor step) and the gripper
+    /// critic, `r = max(policy_average, 1 / n)` at the n-th step: the mean of every step so
+    /// far until `n = 1 / policy_average`, an exponential average after that.
+    fn average_policy(&self, actor_step: bool) -> Result<(), Error> {
+        let tau = self.cfg.policy_average;
+        let n = self.counters.updates.max(1);
+        if let (Some(avg), true) = (&self.nets.actor_avg, actor_step) {
+            let k = u64::from(self.cfg.actor_every.max(1));
+            let steps = if self.cfg.method == Method::Sirius {
+                n
+            } else {
+                (n / k).max(1)
+            };
+            ops::polyak(
+                avg.theta().as_tensor(),
+                self.nets.actor.theta().as_tensor(),
+                tau.max(1.0 / steps as f32),
+            )?;
+        }
+        if let (Some(avg), Some(g)) = (&self.nets.grip_avg, &self.nets.grip) {
+            ops::polyak(
+                avg.theta().as_tensor(),
+                g.theta().as_tensor(),
+                tau.max(1.0 / n as f32),
+            )?;
+        }
+        Ok(())
+    }
+
+    fn update_networks(&mut self, batch: &Batch) -> Result<UpdateStats, Error> {
         let bt = self.tensors(batch)?;
         let lr = self.cfg.learning_rate;
-        self.policy = None;
+        self.invalidate_policy();
         let mut st = UpdateStats::default();
         if self.cfg.method == Method::Sirius {
             st = sirius::update(self, &bt)?;
@@ -893,7 +951,7 @@ impl Agent {
             None => return Err(Error::Config("bc_update: method has no BC policy".into())),
         }
         self.counters.bc_updates += 1;
-        self.policy = None;
+        self.invalidate_policy();
         Ok(v)
     }
 
@@ -977,6 +1035,20 @@ impl Agent {
         })
     }
 
+    /// [`Agent::weights`] with the averaged actor and gripper critic in place of the latest
+    /// ones ([`AgentConfig::policy_average`]; the latest ones when it is 0): what the
+    /// deterministic evaluation policy acts with.
+    pub fn eval_weights(&self) -> Result<PolicyWeights, Error> {
+        let mut w = self.weights()?;
+        if let Some(a) = &self.nets.actor_avg {
+            w.actor = a.snapshot()?;
+        }
+        if let Some(g) = &self.nets.grip_avg {
+            w.grip = Some(g.snapshot()?);
+        }
+        Ok(w)
+    }
+
     /// Words of this agent's [`PolicyWeights::to_flat`] blob.
     pub fn flat_len(&self) -> usize {
         FlatHeader::LEN + self.blob_nets().map(|m| m.dims().len()).sum::<usize>()
@@ -1028,14 +1100,35 @@ impl Agent {
             .chain(&n.bc)
     }
 
-    /// Acts with the current weights (refreshing the cached [`Policy`] after updates).
+    /// Acts with the current weights (refreshing the cached [`Policy`] after updates):
+    /// `Mode::Explore` with the latest ones, `Mode::Eval` with [`Agent::eval_weights`].
     pub fn act(&mut self, obs: &[f32], mode: Mode) -> Result<Decision, Error> {
-        if self.policy.is_none() {
-            let mut p = self.policy()?;
+        let eval = mode == Mode::Eval;
+        let cached = if eval {
+            &self.eval_policy
+        } else {
+            &self.policy
+        };
+        if cached.is_none() {
+            let w = if eval {
+                self.eval_weights()?
+            } else {
+                self.weights()?
+            };
+            let mut p = Policy::new(&self.cfg, w, self.cfg.seed ^ 0x9e37_79b9)?;
             p.rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ self.counters.updates ^ 0x5eed);
-            self.policy = Some(p);
+            if eval {
+                self.eval_policy = Some(p);
+            } else {
+                self.policy = Some(p);
+            }
         }
-        match &mut self.policy {
+        let cached = if eval {
+            &mut self.eval_policy
+        } else {
+            &mut self.policy
+        };
+        match cached {
             Some(p) => p.act(obs, mode),
             None => Err(Error::Config("policy unavailable".into())),
         }

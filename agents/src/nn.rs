@@ -145,6 +145,16 @@ impl Mlp {
         Ok(())
     }
 
+    /// A copy under another checkpoint name, drawing nothing from the init RNG (so adding
+    /// one leaves every other network's init, and the run's random course, as it was).
+    pub fn duplicate(&self, name: &str) -> Result<Self, Error> {
+        Ok(Self {
+            name: name.to_string(),
+            dims: self.dims,
+            theta: Var::from_tensor(&self.theta.as_tensor().copy()?)?,
+        })
+    }
+
     /// A plain-slice copy for inference.
     pub fn snapshot(&self) -> Result<MlpWeights, Error> {
         MlpWeights::from_theta(self.dims, self.theta.as_tensor().to_vec1::<f32>()?)

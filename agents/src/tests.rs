@@ -506,6 +506,111 @@ fn checkpoint_resumes_exactly_and_refuses_bad_files() {
     );
 }
 
+fn theta(m: &crate::nn::Mlp) -> Vec<f32> {
+    m.theta().as_tensor().to_vec1::<f32>().unwrap()
+}
+
+/// `policy_average`: below `1 / policy_average` steps the averaged actor and gripper critic
+/// are the plain mean of the weights after each step, and the deterministic policy
+/// (`Mode::Eval`) acts with them while exploration keeps the latest weights.
+#[test]
+fn the_averaged_policy_is_the_mean_of_the_steps_and_what_evaluation_acts_with() {
+    let cfg = AgentConfig {
+        policy_average: 0.001,
+        ..small(Method::Gains)
+    };
+    let mut agent = Agent::new(&cfg).unwrap();
+    let (mut actors, mut grips) = (vec![], vec![]);
+    for s in 0..3 {
+        agent.update(&batch(&cfg, 40 + s)).unwrap();
+        actors.push(theta(&agent.nets.actor));
+        grips.push(theta(agent.nets.grip.as_ref().unwrap()));
+    }
+    let mean = |v: &[Vec<f32>]| -> Vec<f32> {
+        (0..v[0].len())
+            .map(|i| v.iter().map(|t| t[i]).sum::<f32>() / v.len() as f32)
+            .collect()
+    };
+    for (avg, want) in [
+        (theta(agent.nets.actor_avg.as_ref().unwrap()), mean(&actors)),
+        (theta(agent.nets.grip_avg.as_ref().unwrap()), mean(&grips)),
+    ] {
+        let worst = avg
+            .iter()
+            .zip(&want)
+            .map(|(a, w)| (a - w).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst < 1e-5, "average off the mean by {worst}");
+    }
+    // The three steps moved the actor, so the average is not the latest weights.
+    assert_ne!(mean(&actors), actors[2]);
+    let obs: Vec<f32> = (0..cfg.obs_dim).map(|i| 0.1 * i as f32 - 0.5).collect();
+    let eval = agent.act(&obs, Mode::Eval).unwrap();
+    let mut averaged = crate::Policy::new(&cfg, agent.eval_weights().unwrap(), 1).unwrap();
+    let mut latest = agent.policy().unwrap();
+    assert_eq!(averaged.act(&obs, Mode::Eval).unwrap(), eval);
+    assert_ne!(latest.act(&obs, Mode::Eval).unwrap().action, eval.action);
+    assert_eq!(
+        agent.eval_weights().unwrap().critics,
+        agent.weights().unwrap().critics
+    );
+
+    // Off (the agent's default): no averaged networks, evaluation acts with the latest.
+    let off = small(Method::Gains);
+    let mut plain = Agent::new(&off).unwrap();
+    plain.update(&batch(&off, 40)).unwrap();
+    assert!(plain.nets.actor_avg.is_none() && plain.nets.grip_avg.is_none());
+    assert_eq!(plain.eval_weights().unwrap(), plain.weights().unwrap());
+    // The copies draw nothing from the init RNG: same initial networks either way.
+    assert_eq!(
+        theta(&Agent::new(&off).unwrap().nets.critics[1]),
+        theta(&Agent::new(&cfg).unwrap().nets.critics[1])
+    );
+}
+
+/// The average survives a checkpoint; a checkpoint without one (written with the average
+/// off) loads with it at the latest weights; evaluating with the average off ignores it.
+#[test]
+fn the_averaged_policy_survives_a_checkpoint_and_starts_at_the_latest_without_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = AgentConfig {
+        policy_average: 0.001,
+        ..small(Method::Gains)
+    };
+    let mut a = Agent::new(&cfg).unwrap();
+    for s in 0..3 {
+        a.update(&batch(&cfg, 50 + s)).unwrap();
+    }
+    let with = dir.path().join("with.safetensors");
+    a.save(&with).unwrap();
+    let mut b = Agent::new(&AgentConfig {
+        seed: 7,
+        ..cfg.clone()
+    })
+    .unwrap();
+    b.load(&with).unwrap();
+    assert_eq!(b.eval_weights().unwrap(), a.eval_weights().unwrap());
+    assert_ne!(b.eval_weights().unwrap().actor, b.weights().unwrap().actor);
+
+    let off = AgentConfig {
+        policy_average: 0.0,
+        ..cfg.clone()
+    };
+    let mut latest = Agent::new(&off).unwrap();
+    latest.load(&with).unwrap();
+    assert_eq!(latest.eval_weights().unwrap(), a.weights().unwrap());
+
+    let mut old = Agent::new(&off).unwrap();
+    for s in 0..3 {
+        old.update(&batch(&off, 60 + s)).unwrap();
+    }
+    let without = dir.path().join("without.safetensors");
+    old.save(&without).unwrap();
+    let mut c = Agent::new(&cfg).unwrap();
+    c.load(&without).unwrap();
+    assert_eq!(c.eval_weights().unwrap(), old.weights().unwrap());
+}
+
 /// A one-step problem (done = 1): reward 1 - |a - a*|^2 summed, a* fixed. GAINS's critic and
 /// actor must move the deterministic action towards a*.
 #[test]
