@@ -171,6 +171,10 @@ pub fn agent_config_for(
     // inconsistent operator: twelve seeds 82 % at 4k, 90 % at 5k (100 trials each) against six
     // seeds 48 % and 83.5 % with 0.005 (README, "Polyak rate").
     cfg.polyak_tau = 0.01;
+    // Not in the paper: evaluation acts with an average of the actor's recent weights
+    // (`AgentConfig::policy_average`), since the latest policy swings by 10-20 points
+    // between snapshots 100 env steps apart (README, "The averaged policy").
+    cfg.policy_average = 0.001;
     cfg.online_capacity = 200_000;
     cfg.intervention_capacity = 200_000;
     Ok(cfg)
@@ -189,11 +193,17 @@ fn to_env_action(d: &agents::Decision, out: &mut [f32]) {
     }
 }
 
-fn snapshot_policy(agent: &Agent, seed: u64) -> Result<Policy> {
+/// An inference copy of `agent`: for `Mode::Eval` with the averaged actor and gripper
+/// critic (`Agent::eval_weights`), for `Mode::Explore` with the latest weights, as training.
+fn snapshot_policy(agent: &Agent, seed: u64, mode: Mode) -> Result<Policy> {
     // No random gripper flips: an exploring evaluation shows the candidates' selection alone.
     let mut cfg = agent.config().clone();
     cfg.gripper_epsilon = 0.0;
-    Ok(Policy::new(&cfg, agent.weights()?, seed)?)
+    let w = match mode {
+        Mode::Eval => agent.eval_weights()?,
+        Mode::Explore => agent.weights()?,
+    };
+    Ok(Policy::new(&cfg, w, seed)?)
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -215,6 +225,16 @@ pub struct EvalReport {
     pub episodes: Vec<EpisodeTrace>,
 }
 
+/// Which weights the deterministic evaluation policy acts with.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EvalWeights {
+    /// The averaged actor and gripper critic (`[agent] policy_average`; the latest weights
+    /// for a run without it).
+    Averaged,
+    /// The latest weights, as exploration acts with them (`gains eval --latest`).
+    Latest,
+}
+
 /// Evaluates a run directory's newest checkpoint (multi-process or in-process run):
 /// deterministic policy (`Mode::Eval`; `Mode::Explore` acts as in training, for diagnosis),
 /// no intervention, safety enforced.
@@ -224,15 +244,21 @@ pub fn evaluate_run(
     seed: u64,
     disturb: bool,
     mode: Mode,
+    weights: EvalWeights,
     trace: Option<&mut dyn Write>,
 ) -> Result<EvalReport> {
     let ck = run.join("checkpoints").join("latest.safetensors");
-    evaluate_checkpoint(run, &ck, trials, seed, disturb, mode, trace)
+    evaluate_checkpoint(run, &ck, trials, seed, disturb, (mode, weights), trace)
 }
 
 /// The learning curve of a run: each `checkpoints/step_<N>.safetensors` snapshot evaluated
 /// like [`evaluate_run`], in step order.
-pub fn evaluate_curve(run: &Path, trials: u32, seed: u64) -> Result<Vec<(u64, EvalReport)>> {
+pub fn evaluate_curve(
+    run: &Path,
+    trials: u32,
+    seed: u64,
+    weights: EvalWeights,
+) -> Result<Vec<(u64, EvalReport)>> {
     let dir = run.join("checkpoints");
     let mut snaps: Vec<(u64, std::path::PathBuf)> = std::fs::read_dir(&dir)
         .with_context(|| format!("listing {}", dir.display()))?
@@ -254,7 +280,7 @@ pub fn evaluate_curve(run: &Path, trials: u32, seed: u64) -> Result<Vec<(u64, Ev
         .map(|(step, p)| {
             Ok((
                 step,
-                evaluate_checkpoint(run, &p, trials, seed, false, Mode::Eval, None)?,
+                evaluate_checkpoint(run, &p, trials, seed, false, (Mode::Eval, weights), None)?,
             ))
         })
         .collect()
@@ -266,7 +292,7 @@ pub fn evaluate_checkpoint(
     trials: u32,
     seed: u64,
     disturb: bool,
-    mode: Mode,
+    (mode, weights): (Mode, EvalWeights),
     trace: Option<&mut dyn Write>,
 ) -> Result<EvalReport> {
     let cfg_path = run.join("config.toml");
@@ -288,7 +314,11 @@ pub fn evaluate_checkpoint(
         .get("agent")
         .and_then(|a| a.as_table())
         .context("the run's config has no [agent] section")?;
-    let cfg = AgentConfig::from_toml_str(&agent_table.to_string())?;
+    let mut cfg = AgentConfig::from_toml_str(&agent_table.to_string())?;
+    if weights == EvalWeights::Latest {
+        // No averaged networks: evaluation acts with the latest ones.
+        cfg.policy_average = 0.0;
+    }
     let mut agent = Agent::new(&cfg)?;
     agent
         .load(ck)
@@ -417,7 +447,7 @@ fn evaluate_with(
     setup: &EvalSetup,
     mut trace: Option<&mut dyn Write>,
 ) -> Result<EvalReport> {
-    let mut policy = snapshot_policy(agent, setup.seed)?;
+    let mut policy = snapshot_policy(agent, setup.seed, setup.mode)?;
     let mut cfg = EnvConfig::new(setup.task, setup.seed);
     cfg.spread = setup.spread;
     cfg.reward = RewardMode::Sparse;
@@ -589,7 +619,7 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
         flags: 0,
     };
     let mut has_pending = false;
-    let mut policy = snapshot_policy(&agent, opt.seed)?;
+    let mut policy = snapshot_policy(&agent, opt.seed, Mode::Explore)?;
     let mut policy_version = 0u64;
     let mut last = agents::UpdateStats::default();
     let mut ep_return = 0.0f64;
@@ -699,7 +729,7 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                 if steps == opt.warmup.max(1) {
                     let (shift, scale) = obs_stats.shift_scale();
                     agent.set_obs_normalization(shift, scale)?;
-                    policy = snapshot_policy(&agent, opt.seed ^ 0x0B5)?;
+                    policy = snapshot_policy(&agent, opt.seed ^ 0x0B5, Mode::Explore)?;
                     write_config(opt, agent.config())?;
                 }
             }

@@ -60,6 +60,10 @@ struct EvalArgs {
     /// tail) instead of the deterministic policy: shows whether the actor lags its critics.
     #[arg(long)]
     explore: bool,
+    /// Act with the latest weights instead of the averaged policy (`[agent]
+    /// policy_average`): what the average adds.
+    #[arg(long)]
+    latest: bool,
     /// Write every control step to this CSV (episode, step, the observation by field, the
     /// action, the expert's action there, the critics' Q and lower-tail score of both,
     /// progress, how the episode ended): where and how a policy fails, step by step.
@@ -630,7 +634,12 @@ fn train(a: TrainArgs) -> Result<()> {
     );
     let mut report = serde_json::to_value(&summary)?;
     if curve_trials > 0 {
-        let curve = print_curve(&out, curve_trials, seed.wrapping_add(1_000_003))?;
+        let curve = print_curve(
+            &out,
+            curve_trials,
+            seed.wrapping_add(1_000_003),
+            inprocess::EvalWeights::Averaged,
+        )?;
         report["curve"] = serde_json::to_value(&curve)?;
     }
     if trials > 0 {
@@ -640,6 +649,7 @@ fn train(a: TrainArgs) -> Result<()> {
             seed.wrapping_add(1_000_003),
             false,
             agents::Mode::Eval,
+            inprocess::EvalWeights::Averaged,
             None,
         )?;
         println!(
@@ -663,8 +673,9 @@ fn print_curve(
     run: &std::path::Path,
     trials: u32,
     seed: u64,
+    weights: inprocess::EvalWeights,
 ) -> Result<Vec<(u64, inprocess::EvalReport)>> {
-    let curve = inprocess::evaluate_curve(run, trials, seed)?;
+    let curve = inprocess::evaluate_curve(run, trials, seed, weights)?;
     let mut csv = String::from(
         "env_steps,success_rate,violation_rate,mean_episode_len,trials,q_start,return_start\n",
     );
@@ -743,8 +754,13 @@ impl Drop for TerminalGuard {
 }
 
 fn eval(a: EvalArgs) -> Result<()> {
+    let weights = if a.latest {
+        inprocess::EvalWeights::Latest
+    } else {
+        inprocess::EvalWeights::Averaged
+    };
     if a.curve {
-        print_curve(&a.run, a.trials, a.seed)?;
+        print_curve(&a.run, a.trials, a.seed, weights)?;
         return Ok(());
     }
     let mut trace = match &a.trace {
@@ -763,6 +779,7 @@ fn eval(a: EvalArgs) -> Result<()> {
         } else {
             agents::Mode::Eval
         },
+        weights,
         trace.as_mut().map(|w| w as &mut dyn std::io::Write),
     )?;
     for (i, t) in e.episodes.iter().enumerate().filter(|_| a.episodes) {

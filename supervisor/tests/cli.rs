@@ -178,8 +178,12 @@ fn in_process_training_runs_labels_interventions_and_checkpoints() {
     assert!(config.contains("obs_norm = true"), "{config}");
     assert!(!config.contains("obs_scale = []"), "{config}");
     assert!(config.contains("spread = \"wide\""), "{config}");
-    // The run evaluates on its own layout, with the deterministic or the exploring policy.
-    for extra in [&[][..], &["--explore"][..]] {
+    // The deterministic policy is the average of the actor's steps (task default).
+    assert!(config.contains("policy_average = 0.001"), "{config}");
+    // The run evaluates on its own layout, with the deterministic policy (averaged, or the
+    // latest weights) or the exploring one.
+    let mut q_start = vec![];
+    for extra in [&[][..], &["--latest"][..], &["--explore"][..]] {
         let e = gains()
             .args(["eval", "--trials", "2", "--json", "--run"])
             .arg(&out)
@@ -196,7 +200,13 @@ fn in_process_training_runs_labels_interventions_and_checkpoints() {
         assert!(j["q_start"].as_f64().unwrap().is_finite(), "{j}");
         let ret = j["return_start"].as_f64().unwrap();
         assert!((-1.0..=10.0).contains(&ret), "{j}");
+        q_start.push(j["q_start"].as_f64().unwrap());
     }
+    // Same first state, another first action: the average is not the latest weights.
+    assert_ne!(
+        q_start[0], q_start[1],
+        "--latest acted with the averaged policy"
+    );
     // The step-by-step trace: Pick-Cube's 29 observation columns, 7 action columns for the
     // policy and 7 for the expert, the critics' readouts, one row per step, every episode
     // ending once, in agreement with the report.
