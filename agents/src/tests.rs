@@ -568,6 +568,65 @@ fn the_averaged_policy_is_the_mean_of_the_steps_and_what_evaluation_acts_with() 
     );
 }
 
+/// The average steps with the actor only (`actor_every`: not on critic-only updates), the
+/// gripper critic's on every update, and past `1 / policy_average` steps it is exponential.
+#[test]
+fn the_average_follows_the_actor_steps_and_turns_exponential() {
+    let close = |a: &[f32], b: &[f32]| {
+        let worst = a
+            .iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst < 1e-5, "off by {worst}");
+    };
+    // actor_every = 2: the actor steps on updates 2, 4, 6.
+    let cfg = AgentConfig {
+        policy_average: 0.001,
+        actor_every: 2,
+        ..small(Method::Gains)
+    };
+    let mut agent = Agent::new(&cfg).unwrap();
+    let (mut actors, mut grips, mut avgs) = (vec![], vec![], vec![]);
+    for s in 0..6 {
+        agent.update(&batch(&cfg, 70 + s)).unwrap();
+        actors.push(theta(&agent.nets.actor));
+        grips.push(theta(agent.nets.grip.as_ref().unwrap()));
+        avgs.push(theta(agent.nets.actor_avg.as_ref().unwrap()));
+    }
+    let mean = |v: Vec<&Vec<f32>>| -> Vec<f32> {
+        (0..v[0].len())
+            .map(|i| v.iter().map(|t| t[i]).sum::<f32>() / v.len() as f32)
+            .collect()
+    };
+    assert_eq!(actors[0], theta(&Agent::new(&cfg).unwrap().nets.actor));
+    assert_eq!(avgs[2], avgs[1], "a critic-only update moved the average");
+    close(&avgs[5], &mean(vec![&actors[1], &actors[3], &actors[5]]));
+    close(
+        &theta(agent.nets.grip_avg.as_ref().unwrap()),
+        &mean(grips.iter().collect()),
+    );
+    // policy_average = 0.6: rates 1, 0.6, 0.6 (1/2 and 1/3 are below it).
+    let cfg = AgentConfig {
+        policy_average: 0.6,
+        ..small(Method::Gains)
+    };
+    let mut agent = Agent::new(&cfg).unwrap();
+    let mut actors = vec![];
+    for s in 0..3 {
+        agent.update(&batch(&cfg, 80 + s)).unwrap();
+        actors.push(theta(&agent.nets.actor));
+    }
+    let want: Vec<f32> = (0..actors[0].len())
+        .map(|i| {
+            let a1 = actors[0][i];
+            let a2 = a1 + 0.6 * (actors[1][i] - a1);
+            a2 + 0.6 * (actors[2][i] - a2)
+        })
+        .collect();
+    close(&theta(agent.nets.actor_avg.as_ref().unwrap()), &want);
+}
+
 /// The average survives a checkpoint; a checkpoint without one (written with the average
 /// off) loads with it at the latest weights; evaluating with the average off ignores it.
 #[test]
