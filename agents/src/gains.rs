@@ -663,39 +663,27 @@ impl Agent {
     /// One learner update on `batch` (see the module docs for the steps), then the step of
     /// the averaged policy ([`AgentConfig::policy_average`]).
     pub fn update(&mut self, batch: &Batch) -> Result<UpdateStats, Error> {
-        // Sirius's update always trains its policy; the others skip the actor on
-        // critic-only updates (`actor_every`).
-        let actor_step = self.cfg.method == Method::Sirius || !self.critic_only();
+        let steps = |a: &Self| (a.opt_actor.t, a.opt_grip.as_ref().map_or(0, |o| o.t));
+        let before = steps(self);
         let st = self.update_networks(batch)?;
-        self.average_policy(actor_step)?;
+        let after = steps(self);
+        if let Some(avg) = &self.nets.actor_avg {
+            self.average_towards(avg, &self.nets.actor, before.0, after.0)?;
+        }
+        if let (Some(avg), Some(g)) = (&self.nets.grip_avg, &self.nets.grip) {
+            self.average_towards(avg, g, before.1, after.1)?;
+        }
         Ok(st)
     }
 
-    /// `avg <- avg + r (theta - avg)` for the actor (after an actor step) and the gripper
-    /// critic, `r = max(policy_average, 1 / n)` at the n-th step: the mean of every step so
-    /// far until `n = 1 / policy_average`, an exponential average after that.
-    fn average_policy(&self, actor_step: bool) -> Result<(), Error> {
-        let tau = self.cfg.policy_average;
-        let n = self.counters.updates.max(1);
-        if let (Some(avg), true) = (&self.nets.actor_avg, actor_step) {
-            let k = u64::from(self.cfg.actor_every.max(1));
-            let steps = if self.cfg.method == Method::Sirius {
-                n
-            } else {
-                (n / k).max(1)
-            };
-            ops::polyak(
-                avg.theta().as_tensor(),
-                self.nets.actor.theta().as_tensor(),
-                tau.max(1.0 / steps as f32),
-            )?;
-        }
-        if let (Some(avg), Some(g)) = (&self.nets.grip_avg, &self.nets.grip) {
-            ops::polyak(
-                avg.theta().as_tensor(),
-                g.theta().as_tensor(),
-                tau.max(1.0 / n as f32),
-            )?;
+    /// `avg <- avg + r (theta - avg)` if `net`'s Adam step count moved from `before` to
+    /// `n` in this update (a critic-only update leaves the actor's alone), with `r =
+    /// max(policy_average, 1 / n)`: the mean of every step so far until `n = 1 /
+    /// policy_average`, an exponential average after that.
+    fn average_towards(&self, avg: &Mlp, net: &Mlp, before: u64, n: u64) -> Result<(), Error> {
+        if n > before {
+            let r = self.cfg.policy_average.max(1.0 / n as f32);
+            ops::polyak(avg.theta().as_tensor(), net.theta().as_tensor(), r)?;
         }
         Ok(())
     }
@@ -1017,7 +1005,11 @@ impl Agent {
 
     /// The inference copy of the current weights (what the learner publishes).
     pub fn policy(&self) -> Result<Policy, Error> {
-        Policy::new(&self.cfg, self.weights()?, self.cfg.seed ^ 0x9e37_79b9)
+        self.policy_from(self.weights()?)
+    }
+
+    fn policy_from(&self, w: PolicyWeights) -> Result<Policy, Error> {
+        Policy::new(&self.cfg, w, self.cfg.seed ^ 0x9e37_79b9)
     }
 
     pub fn weights(&self) -> Result<PolicyWeights, Error> {
@@ -1047,6 +1039,15 @@ impl Agent {
             w.grip = Some(g.snapshot()?);
         }
         Ok(w)
+    }
+
+    /// What a policy acting in `mode` runs: [`Agent::eval_weights`] for `Mode::Eval`, the
+    /// latest [`Agent::weights`] for `Mode::Explore`.
+    pub fn weights_for(&self, mode: Mode) -> Result<PolicyWeights, Error> {
+        match mode {
+            Mode::Eval => self.eval_weights(),
+            Mode::Explore => self.weights(),
+        }
     }
 
     /// Words of this agent's [`PolicyWeights::to_flat`] blob.
@@ -1103,34 +1104,22 @@ impl Agent {
     /// Acts with the current weights (refreshing the cached [`Policy`] after updates):
     /// `Mode::Explore` with the latest ones, `Mode::Eval` with [`Agent::eval_weights`].
     pub fn act(&mut self, obs: &[f32], mode: Mode) -> Result<Decision, Error> {
-        let eval = mode == Mode::Eval;
-        let cached = if eval {
-            &self.eval_policy
-        } else {
-            &self.policy
-        };
-        if cached.is_none() {
-            let w = if eval {
-                self.eval_weights()?
-            } else {
-                self.weights()?
-            };
-            let mut p = Policy::new(&self.cfg, w, self.cfg.seed ^ 0x9e37_79b9)?;
+        if self.policy_slot(mode).is_none() {
+            let mut p = self.policy_from(self.weights_for(mode)?)?;
             p.rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ self.counters.updates ^ 0x5eed);
-            if eval {
-                self.eval_policy = Some(p);
-            } else {
-                self.policy = Some(p);
-            }
+            *self.policy_slot(mode) = Some(p);
         }
-        let cached = if eval {
-            &mut self.eval_policy
-        } else {
-            &mut self.policy
-        };
-        match cached {
+        match self.policy_slot(mode) {
             Some(p) => p.act(obs, mode),
             None => Err(Error::Config("policy unavailable".into())),
+        }
+    }
+
+    /// The cached policy [`Agent::act`] uses in `mode`.
+    fn policy_slot(&mut self, mode: Mode) -> &mut Option<Policy> {
+        match mode {
+            Mode::Eval => &mut self.eval_policy,
+            Mode::Explore => &mut self.policy,
         }
     }
 }

@@ -199,11 +199,7 @@ fn snapshot_policy(agent: &Agent, seed: u64, mode: Mode) -> Result<Policy> {
     // No random gripper flips: an exploring evaluation shows the candidates' selection alone.
     let mut cfg = agent.config().clone();
     cfg.gripper_epsilon = 0.0;
-    let w = match mode {
-        Mode::Eval => agent.eval_weights()?,
-        Mode::Explore => agent.weights()?,
-    };
-    Ok(Policy::new(&cfg, w, seed)?)
+    Ok(Policy::new(&cfg, agent.weights_for(mode)?, seed)?)
 }
 
 #[derive(Clone, Debug, Serialize)]
