@@ -510,6 +510,22 @@ fn theta(m: &crate::nn::Mlp) -> Vec<f32> {
     m.theta().as_tensor().to_vec1::<f32>().unwrap()
 }
 
+/// The element-wise mean of parameter vectors.
+fn mean_of(v: &[&Vec<f32>]) -> Vec<f32> {
+    (0..v[0].len())
+        .map(|i| v.iter().map(|t| t[i]).sum::<f32>() / v.len() as f32)
+        .collect()
+}
+
+fn assert_close(a: &[f32], b: &[f32]) {
+    let worst = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst < 1e-5, "average off by {worst}");
+}
+
 /// `policy_average`: below `1 / policy_average` steps the averaged actor and gripper critic
 /// are the plain mean of the weights after each step, and the deterministic policy
 /// (`Mode::Eval`) acts with them while exploration keeps the latest weights.
@@ -526,22 +542,12 @@ fn the_averaged_policy_is_the_mean_of_the_steps_and_what_evaluation_acts_with() 
         actors.push(theta(&agent.nets.actor));
         grips.push(theta(agent.nets.grip.as_ref().unwrap()));
     }
-    let mean = |v: &[Vec<f32>]| -> Vec<f32> {
-        (0..v[0].len())
-            .map(|i| v.iter().map(|t| t[i]).sum::<f32>() / v.len() as f32)
-            .collect()
-    };
-    for (avg, want) in [
-        (theta(agent.nets.actor_avg.as_ref().unwrap()), mean(&actors)),
-        (theta(agent.nets.grip_avg.as_ref().unwrap()), mean(&grips)),
-    ] {
-        let worst = avg
-            .iter()
-            .zip(&want)
-            .map(|(a, w)| (a - w).abs())
-            .fold(0.0f32, f32::max);
-        assert!(worst < 1e-5, "average off the mean by {worst}");
-    }
+    let mean = |v: &[Vec<f32>]| mean_of(&v.iter().collect::<Vec<_>>());
+    assert_close(
+        &theta(agent.nets.actor_avg.as_ref().unwrap()),
+        &mean(&actors),
+    );
+    assert_close(&theta(agent.nets.grip_avg.as_ref().unwrap()), &mean(&grips));
     // The three steps moved the actor, so the average is not the latest weights.
     assert_ne!(mean(&actors), actors[2]);
     let obs: Vec<f32> = (0..cfg.obs_dim).map(|i| 0.1 * i as f32 - 0.5).collect();
@@ -572,14 +578,6 @@ fn the_averaged_policy_is_the_mean_of_the_steps_and_what_evaluation_acts_with() 
 /// gripper critic's on every update, and past `1 / policy_average` steps it is exponential.
 #[test]
 fn the_average_follows_the_actor_steps_and_turns_exponential() {
-    let close = |a: &[f32], b: &[f32]| {
-        let worst = a
-            .iter()
-            .zip(b)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0.0f32, f32::max);
-        assert!(worst < 1e-5, "off by {worst}");
-    };
     // actor_every = 2: the actor steps on updates 2, 4, 6.
     let cfg = AgentConfig {
         policy_average: 0.001,
@@ -594,17 +592,12 @@ fn the_average_follows_the_actor_steps_and_turns_exponential() {
         grips.push(theta(agent.nets.grip.as_ref().unwrap()));
         avgs.push(theta(agent.nets.actor_avg.as_ref().unwrap()));
     }
-    let mean = |v: Vec<&Vec<f32>>| -> Vec<f32> {
-        (0..v[0].len())
-            .map(|i| v.iter().map(|t| t[i]).sum::<f32>() / v.len() as f32)
-            .collect()
-    };
     assert_eq!(actors[0], theta(&Agent::new(&cfg).unwrap().nets.actor));
     assert_eq!(avgs[2], avgs[1], "a critic-only update moved the average");
-    close(&avgs[5], &mean(vec![&actors[1], &actors[3], &actors[5]]));
-    close(
+    assert_close(&avgs[5], &mean_of(&[&actors[1], &actors[3], &actors[5]]));
+    assert_close(
         &theta(agent.nets.grip_avg.as_ref().unwrap()),
-        &mean(grips.iter().collect()),
+        &mean_of(&grips.iter().collect::<Vec<_>>()),
     );
     // policy_average = 0.6: rates 1, 0.6, 0.6 (1/2 and 1/3 are below it).
     let cfg = AgentConfig {
@@ -624,7 +617,7 @@ fn the_average_follows_the_actor_steps_and_turns_exponential() {
             a2 + 0.6 * (actors[2][i] - a2)
         })
         .collect();
-    close(&theta(agent.nets.actor_avg.as_ref().unwrap()), &want);
+    assert_close(&theta(agent.nets.actor_avg.as_ref().unwrap()), &want);
 }
 
 /// The average survives a checkpoint; a checkpoint without one (written with the average
