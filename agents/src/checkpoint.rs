@@ -17,8 +17,8 @@ use rand_chacha::ChaCha8Rng;
 use safetensors::tensor::{Dtype, TensorView};
 
 use crate::Error;
-use crate::gains::{Agent, ParamGroup};
 use crate::nn::Mlp;
+use crate::sac::{Agent, ParamGroup};
 
 const FORMAT: &str = "gains-checkpoint-1";
 
@@ -264,7 +264,7 @@ impl Agent {
         let word_pos = get("rng_word_pos")?
             .parse::<u128>()
             .map_err(|_| err(path, "bad metadata `rng_word_pos`"))?;
-        let counters = crate::gains::Counters {
+        let counters = crate::sac::Counters {
             updates: num("updates")?,
             bc_updates: num("bc_updates")?,
             env_steps: num("env_steps")?,

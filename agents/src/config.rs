@@ -7,32 +7,7 @@ use serde::{Deserialize, Serialize};
 use crate::Error;
 pub use crate::nn::Precision;
 
-/// Which learner runs. GAINS is the paper's method; the others are the baselines of its
-/// "Baselines Implementation" appendix, one file each under `baselines/`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "kebab-case")]
-pub enum Method {
-    #[default]
-    Gains,
-    HilSerl,
-    Rlif,
-    Awac,
-    Sirius,
-    Ibrl,
-}
-
-impl Method {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Method::Gains => "gains",
-            Method::HilSerl => "hil-serl",
-            Method::Rlif => "rlif",
-            Method::Awac => "awac",
-            Method::Sirius => "sirius",
-            Method::Ibrl => "ibrl",
-        }
-    }
-}
+pub use crate::methods::Method;
 
 /// GAINS ablations of the paper's "Ablation Studies" (all `true` = full GAINS).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -335,9 +310,10 @@ impl AgentConfig {
         }
     }
 
-    /// Whether the critics are quantile critics (GAINS unless ablated; baselines are scalar).
+    /// Whether the critics are quantile critics ([`crate::Algorithm::distributional`]: GAINS
+    /// unless ablated; baselines are scalar).
     pub fn distributional(&self) -> bool {
-        self.method == Method::Gains && self.ablation.distributional
+        self.method.algorithm().distributional(self)
     }
 
     /// Huber threshold kappa (= R, or 1 under the "kappa = 1" ablation).

@@ -82,8 +82,8 @@ impl Learner {
         }
         let cfg = self.agent.config();
         let size = cfg.batch_size;
-        let pretrain = cfg.method == crate::Method::Ibrl
-            && self.agent.counters().bc_updates < cfg.ibrl.bc_pretrain_steps as u64;
+        let pretrain =
+            self.agent.counters().bc_updates < cfg.method.algorithm().pretrain_steps(cfg);
         self.buffers.sample(&mut self.rng, size, &mut self.batch)?;
         if pretrain {
             let loss = self.agent.bc_update(&self.batch)?;

@@ -23,17 +23,19 @@
 //! # let _ = stats; Ok(()) }
 //! ```
 
-pub mod baselines;
 pub mod bench;
+pub mod blob;
 pub mod buffer;
 pub mod checkpoint;
 pub mod config;
-pub mod gains;
 pub mod learner;
+pub mod methods;
 pub mod nn;
 pub mod obsnorm;
 pub mod ops;
 mod pair;
+pub mod policy;
+pub mod sac;
 pub mod simd;
 pub mod smalli8;
 pub(crate) mod smallmm;
@@ -42,12 +44,12 @@ mod tests;
 
 use std::path::PathBuf;
 
+pub use blob::PolicyWeights;
 pub use buffer::{Batch, ReplayBuffers, Transition, flags};
 pub use config::{AgentConfig, Method};
-pub use gains::{
-    Agent, Counters, CriticReadout, Decision, Mode, Policy, PolicyWeights, UpdateStats,
-};
 pub use learner::Learner;
+pub use policy::{Decision, Mode, Policy};
+pub use sac::{Agent, Algorithm, Counters, CriticReadout, UpdateStats};
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {

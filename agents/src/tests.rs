@@ -6,8 +6,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::config::{Ablation, AgentConfig, Method, RlifVariant};
-use crate::gains::{double_dqn_targets, truncated_targets};
 use crate::nn::normal_fill;
+use crate::sac::{double_dqn_targets, truncated_targets};
 use crate::{Agent, Batch, Error, Mode, flags};
 
 fn small(method: Method) -> AgentConfig {
@@ -1339,7 +1339,7 @@ fn the_actor_min_switch_gives_the_actor_the_critics_mean_instead_of_their_minimu
     assert!(q_on.iter().zip(&q_off).any(|(x, y)| y - x > 1e-3));
     for agent in [&on, &off] {
         let q = agent.q_actor(&s, &a).unwrap().to_vec1::<f32>().unwrap();
-        let z = crate::gains::critic_atoms(&agent.nets.critics, &s, &a)
+        let z = crate::sac::critic_atoms(&agent.nets.critics, &s, &a)
             .unwrap()
             .to_vec2::<f32>()
             .unwrap();

@@ -1,7 +1,7 @@
 //! RLIF (Luo et al., "RLIF: Interactive Imitation Learning as Reinforcement Learning", ICLR
 //! 2024).
 //!
-//! Off-policy RL (here the shared SAC path with scalar critics) whose reward comes from the
+//! Off-policy RL (the shared SAC update with scalar critics) whose reward comes from the
 //! intervention signal: -1 on the transition immediately before an intervention.
 //! - [`RlifVariant::Original`]: that is the only reward, as published.
 //! - [`RlifVariant::Fair`] (the GAINS paper's setting): it also keeps the success reward and
@@ -9,18 +9,23 @@
 
 use crate::buffer::flags;
 use crate::config::{AgentConfig, RlifVariant};
-use crate::gains::paper_reward;
+use crate::sac::{Algorithm, paper_reward};
 
-pub(crate) fn reward(cfg: &AgentConfig, r: f32, f: u32) -> f32 {
-    match cfg.rlif.variant {
-        RlifVariant::Original => {
-            if f & flags::PRE_INTERVENTION != 0 {
-                -1.0
-            } else {
-                0.0
+#[derive(Debug)]
+pub struct Rlif;
+
+impl Algorithm for Rlif {
+    fn reward(&self, cfg: &AgentConfig, r: f32, f: u32) -> f32 {
+        match cfg.rlif.variant {
+            RlifVariant::Original => {
+                if f & flags::PRE_INTERVENTION != 0 {
+                    -1.0
+                } else {
+                    0.0
+                }
             }
+            RlifVariant::Fair => paper_reward(r, f),
         }
-        RlifVariant::Fair => paper_reward(cfg, r, f),
     }
 }
 
@@ -30,6 +35,7 @@ mod tests {
 
     #[test]
     fn variants_differ_exactly_in_task_and_safety_terms() {
+        let reward = |c: &AgentConfig, r, f| Rlif.reward(c, r, f);
         let mut c = AgentConfig::default();
         c.rlif.variant = RlifVariant::Original;
         assert_eq!(reward(&c, 10.0, flags::SUCCESS), 0.0);
