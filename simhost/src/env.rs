@@ -10,23 +10,8 @@ use crate::safety::{SafetyFacts, Violation};
 use crate::sim::{Sim, SimError};
 use crate::task::{self, DisturbanceKind, MAX_ACTION_DIM, Spread, Task, TaskId, TaskSpec};
 
-/// Paper: +10 for success, -1 for a safety violation (and for the step before an
-/// intervention, which the actor adds), 0 otherwise; -0.05 per step on real robots.
-pub const SUCCESS_REWARD: f32 = 10.0;
-pub const VIOLATION_REWARD: f32 = -1.0;
-pub const TIME_PENALTY: f32 = -0.05;
-
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum RewardMode {
-    /// +10 / -1 / 0 (simulation, as in the paper).
-    #[default]
-    Sparse,
-    /// +10 / -1 / -0.05 per other step (real-robot setting).
-    SparseTimePenalty,
-    /// The appendix's dense expert reward.
-    Dense,
-}
+/// The paper's rewards (+10 success, -1 violation, 0 or -0.05 otherwise) are `hilrm`'s.
+pub use hilrm::reward::{RewardMode, SUCCESS_REWARD, TIME_PENALTY, VIOLATION_REWARD};
 
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EnvConfig {
@@ -98,6 +83,9 @@ pub enum ActionError {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct StepOutcome {
     pub reward: f32,
+    /// What a transition stores for this step: `reward` without a violation's penalty,
+    /// which the agent adds from the transition's flag (`hilrm::StepReward::task`).
+    pub task_reward: f32,
     pub dense_reward: f32,
     pub success: bool,
     /// Success or (when enforced) a safety violation ended the episode.
@@ -288,23 +276,17 @@ impl Env {
         let truncated = !terminated && self.step >= self.spec.episode_len;
         self.done = terminated || truncated;
 
-        let reward = match self.cfg.reward {
-            RewardMode::Dense => eval.dense_reward as f32,
-            mode => {
-                if eval.success {
-                    SUCCESS_REWARD
-                } else if violation.is_some() {
-                    VIOLATION_REWARD
-                } else if mode == RewardMode::SparseTimePenalty {
-                    TIME_PENALTY
-                } else {
-                    0.0
-                }
-            }
-        };
+        let r = hilrm::step_reward(
+            self.cfg.reward,
+            self.spec.success_reward,
+            eval.success,
+            violation,
+            eval.dense_reward as f32,
+        );
         self.task.observe(&self.sim, &mut self.obs);
         Ok(StepOutcome {
-            reward,
+            reward: r.reward,
+            task_reward: r.task,
             dense_reward: eval.dense_reward as f32,
             success: eval.success,
             terminated,

@@ -183,11 +183,7 @@ impl Plant {
         }
         f.facts = facts_to_schema(&o.facts);
         // Task reward only: the violation penalty is the watchdog's call.
-        f.reward = match (o.violation, self.env.config().reward) {
-            (Some(_), RewardMode::Sparse) => 0.0,
-            (Some(_), RewardMode::SparseTimePenalty) => crate::env::TIME_PENALTY,
-            _ => o.reward,
-        };
+        f.reward = o.task_reward;
         f.dense_reward = o.dense_reward;
         let mut flags = 0;
         if o.success {

@@ -14,9 +14,9 @@ use nalgebra::{SMatrix, SVector};
 use crate::assets::{self, AssetError};
 use crate::safety::SafetyFacts;
 
-/// Physics step (paper: 2 ms) and control period (10 Hz).
+/// Physics step (paper: 2 ms) and control period (10 Hz, `hilrm`'s).
 pub const PHYSICS_DT: f64 = 0.002;
-pub const CONTROL_DT: f64 = 0.1;
+pub use hilrm::CONTROL_DT;
 pub const N_SUBSTEPS: usize = 50;
 
 /// Panda home configuration (gym-hil's, TCP above the table pointing down).

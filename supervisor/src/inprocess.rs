@@ -147,20 +147,17 @@ pub fn agent_config_for(
     method: Method,
     seed: u64,
 ) -> Result<AgentConfig> {
-    let env = Env::new(EnvConfig::new(task, 0)).context("building the task")?;
-    let spec = env.spec();
+    let spec = task.spec();
     let mut cfg = AgentConfig {
         method,
         seed,
         obs_dim: spec.obs_dim(),
         act_dim: spec.action.driven(spread),
         gripper_actions: if spec.action.discrete.is_some() { 2 } else { 0 },
+        // The task's (paper's) tau_th and success reward R, which kappa follows.
+        tau_th: spec.tau_th,
+        success_reward: spec.success_reward,
         ..AgentConfig::default()
-    };
-    // Paper's hyper-parameter table: tau_th 0.5 for Pick-Cube / Straighten-Rope, 0.7 else.
-    cfg.tau_th = match task {
-        TaskId::PickCube | TaskId::StraightenRope => 0.5,
-        TaskId::OpenCabinet | TaskId::ArrangeBoxes => 0.7,
     };
     // Rewards here are O(1) per step (dense) or +10 once (sparse): an entropy bonus starting
     // at alpha = 1 would swamp them for thousands of updates before auto-tuning brings it down.
@@ -310,7 +307,9 @@ pub fn evaluate_checkpoint(
         .get("agent")
         .and_then(|a| a.as_table())
         .context("the run's config has no [agent] section")?;
-    let mut cfg = AgentConfig::from_toml_str(&agent_table.to_string())?;
+    // The configuration the checkpoint records; a config.toml that disagrees is refused.
+    let mut cfg = crate::runfolder::eval_config(run, ck, agent_table)?;
+    crate::validate::agent_for_task(&cfg, task)?;
     if weights == EvalWeights::Latest {
         // No averaged networks: evaluation acts with the latest ones.
         cfg.policy_average = 0.0;
@@ -699,13 +698,10 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                 f |= flags::GRIPPER_CHANGED;
             }
             last_discrete = discrete;
-            // The buffer stores the task reward alone; the agent adds the -1 penalties from
-            // the flags (so methods that treat them differently, e.g. RLIF, can).
-            let task_reward = match (o.violation, opt.reward) {
-                (Some(_), RewardMode::Sparse) => 0.0,
-                (Some(_), RewardMode::SparseTimePenalty) => simhost::env::TIME_PENALTY,
-                _ => o.reward,
-            };
+            // The buffer stores the task reward alone (`hilrm::step_reward`); the agent adds
+            // the -1 penalties from the flags (so methods that treat them differently, e.g.
+            // RLIF, can).
+            let task_reward = o.task_reward;
             pending.obs.copy_from_slice(&obs);
             pending.action.copy_from_slice(&action[..driven]);
             pending.gripper = discrete as u32;

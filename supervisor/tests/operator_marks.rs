@@ -45,7 +45,7 @@ impl Loop {
             teleop: teleop::Teleop::new(task, Box::new(op)).unwrap(),
             actor: actor::Actor::new(cfg, false, 3).unwrap(),
             judge: watchdog::Judge::new(
-                watchdog::spec_of(task),
+                task.spec(),
                 &WatchdogSection::default(),
                 Mode::Lockstep,
             ),

@@ -25,9 +25,9 @@
 use std::sync::mpsc::{Receiver, TryRecvError};
 
 use anyhow::{Result, bail};
+use hilrm::ActionSpec;
 use shm_schema::config::TeleopSection;
 use shm_schema::{Frame, MAX_ACT, Source, frame, intervention};
-use simhost::task::ActionSpec;
 
 use crate::{Operator, Status};
 
@@ -599,7 +599,7 @@ mod device {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use simhost::tasks::{arrange_boxes, open_cabinet, pick_cube, straighten_rope};
+    use hilrm::tasks::{arrange_boxes, open_cabinet, pick_cube, straighten_rope};
 
     fn settings(mode: PadMode) -> PadSettings {
         PadSettings {

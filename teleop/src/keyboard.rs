@@ -22,8 +22,8 @@ use std::time::Duration;
 use anyhow::{Context, Result};
 use crossterm::event::{self, KeyCode, KeyEvent, KeyEventKind, KeyModifiers};
 use crossterm::{cursor, queue, terminal};
+use hilrm::TaskSpec;
 use shm_schema::{EventKind, Frame, Reason, Source, frame, intervention};
-use simhost::task::TaskSpec;
 
 use crate::{Operator, Status};
 

@@ -17,10 +17,10 @@ use std::io::Write;
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
+use hilrm::TaskId;
 use iceoryx2::prelude::*;
 use shm_schema::process::{HeartbeatSender, RoleCtx};
 use shm_schema::{Channel, Event, EventKind, Frame, Intervention, MAX_ACT, Role, Source, frame};
-use simhost::TaskId;
 use simhost::task::Task;
 
 /// What an operator's screen shows (devices draw it; simulated operators ignore it).
@@ -199,14 +199,14 @@ pub fn operator_from_config(ctx: &RoleCtx) -> Result<Box<dyn Operator>> {
             let params = preset.params().with_overrides(&t.sim)?;
             Box::new(operator::SimOperator::new(
                 params,
-                *simhost::task::build(task)?.1.spec(),
+                *task.spec(),
                 ctx.cfg.run.seed,
             ))
         }
         "keyboard" => {
             let task: TaskId = ctx.cfg.run.task.parse().map_err(anyhow::Error::msg)?;
             Box::new(keyboard::KeyboardOperator::new(
-                simhost::task::build(task)?.1.spec(),
+                task.spec(),
                 t.device_gain,
                 device_source(t)?,
             )?)
@@ -219,7 +219,7 @@ pub fn operator_from_config(ctx: &RoleCtx) -> Result<Box<dyn Operator>> {
 #[cfg(feature = "gamepad")]
 fn gamepad_operator(ctx: &RoleCtx, pad: gamepad::PadSettings) -> Result<Box<dyn Operator>> {
     let task: TaskId = ctx.cfg.run.task.parse().map_err(anyhow::Error::msg)?;
-    let spec = *simhost::task::build(task)?.1.spec();
+    let spec = *task.spec();
     let mapper = gamepad::GamepadMapper::new(pad, &spec.action)?;
     Ok(Box::new(gamepad::GamepadOperator::open(mapper)?))
 }

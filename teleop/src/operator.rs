@@ -22,18 +22,18 @@
 use std::str::FromStr;
 
 use anyhow::{Result, bail};
+use hilrm::TaskSpec;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::Serialize;
 use shm_schema::config::SimOperatorOverrides;
 use shm_schema::{Frame, Source, frame};
-use simhost::task::TaskSpec;
 
 use crate::Operator;
 
 /// Seconds per control step (every HIL-RM task runs at 10 Hz).
-pub const CONTROL_DT: f64 = simhost::sim::CONTROL_DT;
+pub const CONTROL_DT: f64 = hilrm::CONTROL_DT;
 
 /// A drawn delay in seconds.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
@@ -505,7 +505,7 @@ impl Operator for SimOperator {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use simhost::TaskId;
+    use hilrm::TaskId;
 
     #[test]
     fn overrides_apply_and_impossible_people_are_refused() {
@@ -570,12 +570,12 @@ mod tests {
     }
 
     fn spec() -> TaskSpec {
-        *simhost::task::build(TaskId::PickCube).unwrap().1.spec()
+        *TaskId::PickCube.spec()
     }
 
     /// An ideal operator (no deviation cue) that has seen an episode's first frame, the
     /// workspace, and a frame to go on with (flags cleared).
-    fn watching_ideal() -> (SimOperator, simhost::safety::Workspace, Frame) {
+    fn watching_ideal() -> (SimOperator, hilrm::Workspace, Frame) {
         let p = no_deviation(Preset::Ideal.params());
         let mut o = SimOperator::new(p, spec(), 1);
         let w = spec().safety.workspace;

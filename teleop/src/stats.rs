@@ -9,12 +9,13 @@
 //! differences > 10 frames, within 20–50 frames and > 100 frames.
 
 use anyhow::{Context, Result};
+use hilrm::TaskId;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use shm_schema::{Command, EpisodeEnd, Frame, MAX_ACT, Reason, Source, Verdict, frame};
+use simhost::EnvConfig;
 use simhost::process::Plant;
-use simhost::{EnvConfig, TaskId};
 
 use crate::Operator;
 use crate::operator::{CONTROL_DT, Cue, SimOperator, SimParams};
@@ -154,7 +155,7 @@ pub fn measure(
     repeats: u32,
     seed: u64,
 ) -> Result<OperatorStats> {
-    let spec = *simhost::task::build(task)?.1.spec();
+    let spec = *task.spec();
     let dim = spec.action.dim();
     let (_sim, expert_task) = simhost::task::build(task)?;
     let frames_per_step = VIDEO_FPS * CONTROL_DT;

@@ -41,6 +41,8 @@ use std::path::Path;
 use std::time::Duration;
 
 use anyhow::Context;
+use hilrm::safety::{SafetyFacts, SafetyLimits, Violation};
+use hilrm::{TaskId, TaskSpec};
 use iceoryx2::prelude::Service;
 use shm_schema::config::{Mode, WatchdogSection};
 use shm_schema::process::{HeartbeatSender, RoleCtx};
@@ -48,28 +50,17 @@ use shm_schema::{
     ActionMsg, Channel, Command, EpisodeEnd, Event, EventKind, Facts, Frame, Heartbeat,
     Intervention, MAX_ACT, Reason, Role, Source, StepId, Verdict, frame, intervention, now_ns,
 };
-use simhost::safety::{SafetyFacts, SafetyLimits, Violation};
-use simhost::{TaskId, TaskSpec};
 
-/// One control period of the HIL-RM tasks (10 Hz): the default real-time deadline.
-pub const CONTROL_PERIOD: Duration = Duration::from_millis(100);
+/// One control period of the HIL-RM tasks (`hilrm::CONTROL_DT`, 10 Hz): the default
+/// real-time deadline.
+pub const CONTROL_PERIOD: Duration = Duration::from_nanos((hilrm::CONTROL_DT * 1e9 + 0.5) as u64);
 /// Longest sleep of the loop, so the stop flag and lost heartbeats are seen promptly.
 pub const MAX_WAIT: Duration = Duration::from_millis(50);
 /// Events queued between two drains (one loop turn: a step's few plus every lost heartbeat).
 const MAX_EVENTS: usize = 32;
 
-/// The static spec of a task (no simulator is built).
-pub fn spec_of(task: TaskId) -> &'static TaskSpec {
-    use simhost::tasks::*;
-    match task {
-        TaskId::PickCube => &pick_cube::SPEC,
-        TaskId::OpenCabinet => &open_cabinet::SPEC,
-        TaskId::ArrangeBoxes => &arrange_boxes::SPEC,
-        TaskId::StraightenRope => &straighten_rope::SPEC,
-    }
-}
-
-/// The wire facts as simhost's `SafetyFacts`, so the same `SafetyLimits::judge` decides.
+/// The wire facts as `hilrm`'s `SafetyFacts`, so the same `SafetyLimits::judge` decides as
+/// in `simhost::Env`.
 pub fn safety_facts(f: &Facts) -> SafetyFacts {
     let mut s = SafetyFacts::default();
     s.joint_vel_ratio = f.joint_vel_ratio;
@@ -694,7 +685,7 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> anyhow::Result<()> {
         .parse()
         .map_err(anyhow::Error::msg)
         .context("run.task")?;
-    let spec = spec_of(task);
+    let spec = task.spec();
     let mut judge = Judge::new(spec, &ctx.cfg.watchdog, ctx.cfg.run.mode);
 
     let bus = ctx.bus::<S>()?;
@@ -812,10 +803,15 @@ mod tests {
     use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
     const MS: u64 = 1_000_000;
-    const SPEC: &TaskSpec = &simhost::tasks::pick_cube::SPEC;
+    const SPEC: &TaskSpec = &hilrm::tasks::pick_cube::SPEC;
 
     fn judge(mode: Mode) -> Judge {
         Judge::new(SPEC, &WatchdogSection::default(), mode)
+    }
+
+    #[test]
+    fn the_default_deadline_is_the_tasks_control_period() {
+        assert_eq!(CONTROL_PERIOD, Duration::from_millis(100));
     }
 
     /// A frame of pick-cube with the TCP well inside the workspace.

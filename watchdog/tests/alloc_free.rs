@@ -8,7 +8,7 @@ use watchdog::Judge;
 #[path = "../../shm-schema/tests/common/counting.rs"]
 mod counting;
 
-const SPEC: &simhost::TaskSpec = &simhost::tasks::pick_cube::SPEC;
+const SPEC: &hilrm::TaskSpec = &hilrm::tasks::pick_cube::SPEC;
 
 fn frame_at(episode: u64, step: u32, flags: u32, tcp: [f64; 3]) -> Frame {
     let mut f = Frame::zeroed();

@@ -54,11 +54,9 @@ use mujoco_rs::prelude::MjtObjBase;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::safety::{SafetyLimits, Workspace};
 use crate::sim::{PoseTarget, Sim, SimError};
 use crate::task::{
-    ActionSpec, DisturbanceKind, ObsField, POS_STEP, Reader, Spread, Task, TaskEval, TaskId,
-    TaskSpec, Writer, delta_target, field,
+    DisturbanceKind, POS_STEP, Reader, Spread, Task, TaskEval, TaskSpec, Writer, delta_target,
 };
 
 pub const SCENE: &str = r#"<mujoco model="arrange-boxes">
@@ -93,28 +91,8 @@ pub const SCENE: &str = r#"<mujoco model="arrange-boxes">
   </worldbody>
 </mujoco>"#;
 
-const OBS: &[ObsField] = &[field("p_tcp", 6), field("p_box", 18)];
-
-pub const SPEC: TaskSpec = TaskSpec {
-    id: TaskId::ArrangeBoxes,
-    episode_len: 200,
-    n_interv: 15,
-    n_noise: 10,
-    obs: OBS,
-    action: ActionSpec {
-        continuous: &["dx", "dy", "dz"],
-        discrete: None,
-        ignored_standard: 0,
-    },
-    safety: SafetyLimits {
-        workspace: Workspace {
-            min: [0.22, -0.32, 0.0],
-            max: [0.72, 0.32, 0.3],
-        },
-        joint_vel_fraction: 1.0,
-        tcp_speed_max: 1.0,
-    },
-};
+/// The task's facts are `hilrm`'s.
+pub use hilrm::tasks::arrange_boxes::SPEC;
 
 pub const N_BOXES: usize = 3;
 /// Pad centres (xy, metres); box `i` belongs on pad `i`.

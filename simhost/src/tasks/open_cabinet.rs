@@ -38,11 +38,10 @@ use mujoco_rs::prelude::MjtObjBase;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::safety::{SafetyLimits, Workspace};
 use crate::sim::{GeomOwner, PANDA_HOME, PoseTarget, Sim, SimError};
 use crate::task::{
-    ActionSpec, DisturbanceKind, ObsField, POS_STEP, ROT_STEP, Reader, Spread, Task, TaskEval,
-    TaskId, TaskSpec, Writer, delta_target, down_quat, field, privileged, rotation_between,
+    DisturbanceKind, POS_STEP, ROT_STEP, Reader, Spread, Task, TaskEval, TaskSpec, Writer,
+    delta_target, down_quat, rotation_between,
 };
 
 /// Cabinet frame: origin at the bottom of the front face, +x into the cabinet (away from the
@@ -90,35 +89,8 @@ pub const SCENE: &str = r#"<mujoco model="open-cabinet">
   </contact>
 </mujoco>"#;
 
-const OBS: &[ObsField] = &[
-    field("p_tcp", 3),
-    field("q_tcp", 4),
-    field("g", 1),
-    field("d_door", 3),
-    privileged("p_handle", 3),
-    privileged("open_dir", 3),
-];
-
-pub const SPEC: TaskSpec = TaskSpec {
-    id: TaskId::OpenCabinet,
-    episode_len: 50,
-    n_interv: 5,
-    n_noise: 5,
-    obs: OBS,
-    action: ActionSpec {
-        continuous: &["dx", "dy", "dz", "drx", "dry", "drz"],
-        discrete: Some("gripper"),
-        ignored_standard: 0,
-    },
-    safety: SafetyLimits {
-        workspace: Workspace {
-            min: [0.2, -0.35, 0.0],
-            max: [0.75, 0.35, 0.45],
-        },
-        joint_vel_fraction: 1.0,
-        tcp_speed_max: 1.0,
-    },
-};
+/// The task's facts are `hilrm`'s.
+pub use hilrm::tasks::open_cabinet::SPEC;
 
 /// Opening at which the task succeeds (paper: d_max = 0.22 m).
 pub const D_MAX: f64 = 0.22;

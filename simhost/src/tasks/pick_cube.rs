@@ -12,11 +12,10 @@ use mujoco_rs::prelude::MjtObjBase;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::safety::{SafetyLimits, Workspace};
 use crate::sim::{PoseTarget, Sim, SimError};
 use crate::task::{
-    ActionSpec, DisturbanceKind, ObsField, POS_STEP, ROT_STEP, Reader, Spread, Task, TaskEval,
-    TaskId, TaskSpec, Writer, delta_target, down_quat, field, privileged, rotation_between,
+    DisturbanceKind, POS_STEP, ROT_STEP, Reader, Spread, Task, TaskEval, TaskSpec, Writer,
+    delta_target, down_quat, rotation_between,
 };
 
 pub const SCENE: &str = r#"<mujoco model="pick-cube">
@@ -30,36 +29,8 @@ pub const SCENE: &str = r#"<mujoco model="pick-cube">
   </worldbody>
 </mujoco>"#;
 
-const OBS: &[ObsField] = &[
-    field("q", 7),
-    field("qd", 7),
-    field("p_tcp", 3),
-    field("g", 1),
-    privileged("p_cube", 3),
-    privileged("q_cube", 4),
-    privileged("q_tcp", 4),
-];
-
-pub const SPEC: TaskSpec = TaskSpec {
-    id: TaskId::PickCube,
-    episode_len: 50,
-    n_interv: 5,
-    n_noise: 5,
-    obs: OBS,
-    action: ActionSpec {
-        continuous: &["dx", "dy", "dz", "drx", "dry", "drz"],
-        discrete: Some("gripper"),
-        ignored_standard: 3,
-    },
-    safety: SafetyLimits {
-        workspace: Workspace {
-            min: [0.2, -0.35, 0.0],
-            max: [0.75, 0.35, 0.45],
-        },
-        joint_vel_fraction: 1.0,
-        tcp_speed_max: 1.0,
-    },
-};
+/// The task's facts are `hilrm`'s.
+pub use hilrm::tasks::pick_cube::SPEC;
 
 const HALF: f64 = 0.02;
 const LIFT: f64 = 0.1;

@@ -57,16 +57,14 @@ use mujoco_rs::prelude::MjtObjBase;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::safety::{SafetyLimits, Workspace};
 use crate::sim::{GeomOwner, PoseTarget, Sim, SimError};
 use crate::task::{
-    ActionSpec, DisturbanceKind, ObsField, POS_STEP, Reader, Spread, Task, TaskEval, TaskId,
-    TaskSpec, Writer, delta_target, field, privileged,
+    DisturbanceKind, POS_STEP, Reader, Spread, Task, TaskEval, TaskSpec, Writer, delta_target,
 };
 
-/// Rope segments (capsule bodies); the rope has `N_SEG + 1` nodes.
-pub const N_SEG: usize = 12;
-pub const N_NODES: usize = N_SEG + 1;
+/// Rope segments (capsule bodies) and nodes (`N_SEG + 1`): `hilrm`'s, since the observation
+/// counts the nodes.
+pub use hilrm::tasks::straighten_rope::{N_NODES, N_SEG};
 pub const SEG_LEN: f64 = 0.03;
 pub const ROPE_LEN: f64 = SEG_LEN * N_SEG as f64;
 pub const ROPE_RADIUS: f64 = 0.01;
@@ -144,32 +142,8 @@ pub fn scene() -> String {
     s
 }
 
-const OBS: &[ObsField] = &[
-    field("p_tcp", 3),
-    field("q_tcp", 4),
-    privileged("rope_xy", 2 * N_NODES),
-];
-
-pub const SPEC: TaskSpec = TaskSpec {
-    id: TaskId::StraightenRope,
-    episode_len: 70,
-    n_interv: 10,
-    n_noise: 2,
-    obs: OBS,
-    action: ActionSpec {
-        continuous: &["dx", "dy"],
-        discrete: Some("z"),
-        ignored_standard: 0,
-    },
-    safety: SafetyLimits {
-        workspace: Workspace {
-            min: [0.25, -0.35, 0.0],
-            max: [0.8, 0.35, 0.3],
-        },
-        joint_vel_fraction: 1.0,
-        tcp_speed_max: 1.0,
-    },
-};
+/// The task's facts are `hilrm`'s.
+pub use hilrm::tasks::straighten_rope::SPEC;
 
 const BOUNDS: ([f64; 3], [f64; 3]) = ([0.2, -0.4, 0.005], [0.85, 0.4, 0.35]);
 

@@ -1,8 +1,8 @@
 //! Raw safety facts (what simhost measures) and the rules that judge them (what the
-//! watchdog enforces). The rules live here, beside the facts, so the standalone environment
-//! and the watchdog process apply exactly the same ones.
+//! watchdog enforces). The rules live here, beside the facts and with no physics, so the
+//! standalone environment, the in-process trainer and the watchdog process apply exactly
+//! the same ones.
 
-use glam::DVec3;
 use serde::{Deserialize, Serialize};
 
 /// Franka Panda joint velocity limits (rad/s, datasheet).
@@ -39,8 +39,9 @@ impl SafetyFacts {
         }
     }
 
-    pub fn observe_tcp(&mut self, p: DVec3) {
-        let p = p.to_array();
+    /// A TCP position (world frame, metres): an array, or simhost's `glam::DVec3`.
+    pub fn observe_tcp(&mut self, p: impl Into<[f64; 3]>) {
+        let p: [f64; 3] = p.into();
         if !self.tcp_seen {
             self.tcp_min = p;
             self.tcp_max = p;
@@ -135,7 +136,7 @@ mod tests {
 
     fn inside() -> SafetyFacts {
         let mut f = SafetyFacts::default();
-        f.observe_tcp(DVec3::new(0.5, 0.0, 0.5));
+        f.observe_tcp([0.5, 0.0, 0.5]);
         f
     }
 
@@ -145,7 +146,7 @@ mod tests {
         assert_eq!(l.judge(&inside()), None);
 
         let mut f = inside();
-        f.observe_tcp(DVec3::new(0.5, 0.6, 0.5));
+        f.observe_tcp([0.5, 0.6, 0.5]);
         assert_eq!(l.judge(&f), Some(Violation::WorkspaceExit));
 
         let mut f = inside();
@@ -165,8 +166,8 @@ mod tests {
     #[test]
     fn a_momentary_exit_within_the_step_counts() {
         let mut f = inside();
-        f.observe_tcp(DVec3::new(0.5, 0.0, -0.01));
-        f.observe_tcp(DVec3::new(0.5, 0.0, 0.5));
+        f.observe_tcp([0.5, 0.0, -0.01]);
+        f.observe_tcp([0.5, 0.0, 0.5]);
         assert_eq!(limits().judge(&f), Some(Violation::WorkspaceExit));
     }
 }
