@@ -579,15 +579,17 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
 /// nanoseconds.
 pub const STAGES: usize = 4;
 
-fn fill_counters(c: &mut [u64; 8], actor: &Actor, sent: u64, waits: u64) {
-    c[0] = actor.steps;
-    c[1] = sent;
-    c[2] = waits;
-    c[3] = actor.weights_version();
-    c[4] = actor.weight_swaps;
-    c[5] = actor.intervention_steps;
-    c[6] = actor.episodes;
-    c[7] = actor.successes;
+fn fill_counters(c: &mut shm_schema::ActorCounters, actor: &Actor, sent: u64, waits: u64) {
+    *c = shm_schema::ActorCounters {
+        steps: actor.steps,
+        transitions_sent: sent,
+        backpressure_waits: waits,
+        weights_version: actor.weights_version(),
+        weight_swaps: actor.weight_swaps,
+        intervention_steps: actor.intervention_steps,
+        episodes: actor.episodes,
+        successes: actor.successes,
+    };
 }
 
 #[cfg(test)]

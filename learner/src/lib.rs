@@ -12,7 +12,7 @@ use agents::{Learner, Transition};
 use anyhow::{Context, Result};
 use iceoryx2::prelude::*;
 use shm_schema::process::{HeartbeatSender, RoleCtx};
-use shm_schema::{Channel, Role, TransitionMsg, now_ns};
+use shm_schema::{Channel, LearnerCounters, Role, TransitionMsg, now_ns};
 
 /// Updates done between two drains of the transition queue.
 const UPDATES_PER_DRAIN: u64 = 4;
@@ -245,15 +245,16 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
             rate = (u - rate_u) as f64 / rate_t.elapsed().as_secs_f64();
             (rate_t, rate_u) = (Instant::now(), u);
         }
-        let cs = hb.counters();
-        cs[0] = received;
-        cs[1] = u;
-        cs[2] = (rate * 100.0) as u64;
-        cs[3] = last_publish;
-        cs[4] = checkpoints;
-        cs[5] = gaps;
-        cs[6] = learner.buffers.online.len() as u64;
-        cs[7] = learner.buffers.intervention.len() as u64;
+        *hb.counters() = LearnerCounters {
+            transitions_received: received,
+            updates: u,
+            updates_per_s_x100: (rate * 100.0) as u64,
+            weights_version: last_publish,
+            checkpoints,
+            seq_gaps: gaps,
+            online_len: learner.buffers.online.len() as u64,
+            intervention_len: learner.buffers.intervention.len() as u64,
+        };
         hb.tick()?;
         if did == 0 {
             shm_schema::wait(&wake, Duration::from_millis(50))?;
@@ -268,11 +269,11 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     learner.checkpoint()?;
     publish(&learner)?;
     metrics.flush()?;
-    let cs = hb.counters();
-    cs[0] = received;
-    cs[1] = learner.agent.counters().updates;
-    cs[6] = learner.buffers.online.len() as u64;
-    cs[7] = learner.buffers.intervention.len() as u64;
+    let cs = hb.counters::<LearnerCounters>();
+    cs.transitions_received = received;
+    cs.updates = learner.agent.counters().updates;
+    cs.online_len = learner.buffers.online.len() as u64;
+    cs.intervention_len = learner.buffers.intervention.len() as u64;
     hb.send_now(now_ns())?;
     tracing::info!(
         updates = learner.agent.counters().updates,

@@ -34,8 +34,13 @@
 //! ```
 
 pub mod config;
+pub mod counters;
 pub mod process;
 pub mod service;
+pub use counters::{
+    ActorCounters, LearnerCounters, RoleCounters, SimhostCounters, TeleopCounters,
+    WatchdogCounters, counter_levels, counter_names,
+};
 pub use service::Ipc;
 
 use std::time::Duration;
@@ -504,8 +509,9 @@ pub struct Heartbeat {
     pub run: u64,
     pub seq: u64,
     pub t_ns: u64,
-    /// Role-specific counters; names in [`counter_names`].
-    pub counters: [u64; 8],
+    /// Role-specific counters: read and written as the role's [`RoleCounters`] struct
+    /// ([`Heartbeat::counters_of`], [`counters`]).
+    pub counters: [u64; counters::HEARTBEAT_COUNTERS],
     pub role: u32,
     pub pid: u32,
 }
@@ -513,53 +519,6 @@ pub struct Heartbeat {
 impl Heartbeat {
     pub fn zeroed() -> Self {
         Zeroable::zeroed()
-    }
-}
-
-/// What each slot of [`Heartbeat::counters`] means, per role.
-pub fn counter_names(role: Role) -> [&'static str; 8] {
-    match role {
-        Role::Simhost => ["steps", "episodes", "holds", "successes", "", "", "", ""],
-        Role::Actor => [
-            "steps",
-            "transitions_sent",
-            "backpressure_waits",
-            "weights_version",
-            "weight_swaps",
-            "intervention_steps",
-            "episodes",
-            "successes",
-        ],
-        Role::Learner => [
-            "transitions_received",
-            "updates",
-            "updates_per_s_x100",
-            "weights_version",
-            "checkpoints",
-            "seq_gaps",
-            "online_len",
-            "intervention_len",
-        ],
-        Role::Teleop => [
-            "steps",
-            "intervention_steps",
-            "segments",
-            "refused",
-            "",
-            "",
-            "",
-            "",
-        ],
-        Role::Watchdog => [
-            "commands",
-            "vetoes",
-            "violations",
-            "segments_refused",
-            "holds",
-            "missed_deadlines",
-            "e_stops",
-            "heartbeats_lost",
-        ],
     }
 }
 
@@ -694,6 +653,15 @@ pub const fn layout_hash() -> u64 {
     ty!(WeightsHeader; run, version, env_steps, publish_ns, len);
     ty!(Event; id, t_ns, count, kind, reason, detail);
     ty!(Heartbeat; run, seq, t_ns, counters, role, pid);
+    // What each counter slot means: reordering or resizing a role's counters changes it.
+    ty!(SimhostCounters; steps, episodes, holds, successes);
+    ty!(ActorCounters; steps, transitions_sent, backpressure_waits, weights_version,
+        weight_swaps, intervention_steps, episodes, successes);
+    ty!(LearnerCounters; transitions_received, updates, updates_per_s_x100, weights_version,
+        checkpoints, seq_gaps, online_len, intervention_len);
+    ty!(TeleopCounters; steps, intervention_steps, segments, refused);
+    ty!(WatchdogCounters; commands, vetoes, violations, segments_refused, holds,
+        missed_deadlines, e_stops, heartbeats_lost);
     h
 }
 

@@ -14,7 +14,7 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::prelude::*;
 
 use crate::config::RunConfig;
-use crate::{Bus, Channel, Heartbeat, Role, SchemaError, now_ns};
+use crate::{Bus, Channel, Heartbeat, Role, RoleCounters, SchemaError, now_ns};
 
 /// What a role needs to run: its run directory, the resolved config and the stop flag.
 #[derive(Clone)]
@@ -71,8 +71,10 @@ impl<S: Service> HeartbeatSender<S> {
         })
     }
 
-    pub fn counters(&mut self) -> &mut [u64; 8] {
-        &mut self.beat.counters
+    /// This role's counters in the next beat, to write in place.
+    pub fn counters<C: RoleCounters>(&mut self) -> &mut C {
+        debug_assert_eq!(self.beat.role, C::ROLE as u32, "counters of another role");
+        C::in_slots(&mut self.beat.counters)
     }
 
     /// Sends when a period has passed since the last beat (cheap to call every loop).

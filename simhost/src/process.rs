@@ -311,11 +311,11 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
                 publish(&mut plant.frame)?;
             }
         }
-        let c = hb.counters();
-        c[0] = plant.steps;
-        c[1] = plant.episodes;
-        c[2] = plant.holds;
-        c[3] = plant.successes;
+        let c = hb.counters::<shm_schema::SimhostCounters>();
+        c.steps = plant.steps;
+        c.episodes = plant.episodes;
+        c.holds = plant.holds;
+        c.successes = plant.successes;
         hb.tick()?;
     }
     if let Some(l) = &latency {

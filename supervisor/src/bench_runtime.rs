@@ -172,7 +172,7 @@ struct Rate {
 
 impl Rate {
     fn see(&mut self, h: &Heartbeat, skip: u64) {
-        let (steps, t) = (h.counters[0], h.t_ns);
+        let (steps, t) = (h.counters_of::<shm_schema::SimhostCounters>().steps, h.t_ns);
         if steps < skip {
             return;
         }
@@ -418,7 +418,9 @@ fn in_process(cfg: RunConfig, dir: &Path, skip: u64) -> Result<(f64, u64, f64)> 
             }
             match Role::from_u32(h.role) {
                 Some(Role::Simhost) => rate.see(&h, skip),
-                Some(Role::Actor) => actor_steps = h.counters[0],
+                Some(Role::Actor) => {
+                    actor_steps = h.counters_of::<shm_schema::ActorCounters>().steps;
+                }
                 _ => {}
             }
         }

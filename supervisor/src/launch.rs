@@ -14,7 +14,9 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use serde::Serialize;
 use shm_schema::config::{CpuPlacement, Mode, RunConfig};
-use shm_schema::{Bus, Channel, Heartbeat, Role};
+use shm_schema::{
+    ActorCounters, Bus, Channel, Heartbeat, LearnerCounters, Role, RoleCounters, WatchdogCounters,
+};
 
 /// Start order: consumers first, so the first frame finds everyone listening.
 pub const START_ORDER: [Role; 5] = [
@@ -62,14 +64,6 @@ pub struct Beats {
     carried: [[u64; 8]; 5],
 }
 
-/// Counters that are levels, not running totals (not summed over restarts).
-fn is_level(r: Role, i: usize) -> bool {
-    matches!(
-        (r, i),
-        (Role::Actor, 3) | (Role::Learner, 1..=4) | (Role::Learner, 6..=7) | (Role::Teleop, 2)
-    )
-}
-
 impl Beats {
     /// Takes every heartbeat of run `run` waiting in `sub`.
     fn drain(
@@ -89,9 +83,16 @@ impl Beats {
         self.last[r as usize].as_ref()
     }
 
-    /// The role's counter summed over its lifetimes in this run.
-    pub fn counter(&self, r: Role, i: usize) -> u64 {
-        self.get(r).map_or(0, |h| h.counters[i]) + self.carried[r as usize][i]
+    /// A role's counters summed over its lifetimes in this run (levels: the latest value).
+    pub fn totals<C: RoleCounters>(&self) -> C {
+        let k = C::ROLE as usize;
+        let mut slots = self.carried[k];
+        if let Some(h) = &self.last[k] {
+            for (s, v) in slots.iter_mut().zip(h.counters) {
+                *s += v;
+            }
+        }
+        C::from_slots(&slots)
     }
 
     pub fn update(&mut self, h: &Heartbeat) {
@@ -102,9 +103,11 @@ impl Beats {
         if let Some(old) = self.last[k]
             && old.pid != h.pid
         {
-            for i in 0..8 {
-                if !is_level(r, i) {
-                    self.carried[k][i] += old.counters[i];
+            // Levels (`RoleCounters::LEVELS`) are not summed over restarts.
+            let levels = shm_schema::counter_levels(r);
+            for ((c, v), level) in self.carried[k].iter_mut().zip(old.counters).zip(levels) {
+                if !level {
+                    *c += v;
                 }
             }
         }
@@ -463,7 +466,7 @@ pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
             };
             cb(&beats, &mut pid_of);
         }
-        let steps = beats.counter(Role::Actor, 0);
+        let steps = beats.totals::<ActorCounters>().steps;
         if s.progress != Progress::Off && last_print.elapsed() >= Duration::from_secs(2) {
             last_print = Instant::now();
             s.say(&progress_line(&beats, t0.elapsed().as_secs_f64()));
@@ -489,19 +492,21 @@ pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
         .chain(back.iter())
         .map(|p| (p.role.name().to_string(), p.starts.saturating_sub(1)))
         .collect();
-    let steps = beats.counter(Role::Actor, 0);
+    let actor = beats.totals::<ActorCounters>();
+    let learner = beats.totals::<LearnerCounters>();
+    let watchdog = beats.totals::<WatchdogCounters>();
     let summary = RunSummary {
-        env_steps: steps,
-        episodes: beats.counter(Role::Actor, 6),
-        successes: beats.counter(Role::Actor, 7),
-        intervention_ratio: beats.counter(Role::Actor, 5) as f64 / steps.max(1) as f64,
-        updates: beats.counter(Role::Learner, 1),
-        transitions_sent: beats.counter(Role::Actor, 1),
-        transitions_received: beats.counter(Role::Learner, 0),
-        transitions_stored: beats.counter(Role::Learner, 6),
-        violations: beats.counter(Role::Watchdog, 2),
-        vetoes: beats.counter(Role::Watchdog, 1),
-        segments_refused: beats.counter(Role::Watchdog, 3),
+        env_steps: actor.steps,
+        episodes: actor.episodes,
+        successes: actor.successes,
+        intervention_ratio: actor.intervention_steps as f64 / actor.steps.max(1) as f64,
+        updates: learner.updates,
+        transitions_sent: actor.transitions_sent,
+        transitions_received: learner.transitions_received,
+        transitions_stored: learner.online_len,
+        violations: watchdog.violations,
+        vetoes: watchdog.vetoes,
+        segments_refused: watchdog.segments_refused,
         restarts,
         placement,
         wall_s: t0.elapsed().as_secs_f64(),
@@ -539,20 +544,21 @@ impl Supervise {
 }
 
 pub fn progress_line(b: &Beats, wall_s: f64) -> String {
-    let steps = b.counter(Role::Actor, 0);
-    let eps = b.counter(Role::Actor, 6);
+    let actor = b.totals::<ActorCounters>();
+    let learner = b.totals::<LearnerCounters>();
+    let (steps, eps) = (actor.steps, actor.episodes);
     format!(
         "{:>7.1} s  steps {:>6}  episodes {:>4}  success {:>5.1} %  intervention {:>5.1} %  \
          updates {:>6} ({:>5.1}/s)  weights v{}  violations {}",
         wall_s,
         steps,
         eps,
-        100.0 * b.counter(Role::Actor, 7) as f64 / eps.max(1) as f64,
-        100.0 * b.counter(Role::Actor, 5) as f64 / steps.max(1) as f64,
-        b.counter(Role::Learner, 1),
-        b.counter(Role::Learner, 2) as f64 / 100.0,
-        b.counter(Role::Actor, 3),
-        b.counter(Role::Watchdog, 2),
+        100.0 * actor.successes as f64 / eps.max(1) as f64,
+        100.0 * actor.intervention_steps as f64 / steps.max(1) as f64,
+        learner.updates,
+        learner.updates_per_s_x100 as f64 / 100.0,
+        actor.weights_version,
+        b.totals::<WatchdogCounters>().violations,
     )
 }
 
@@ -601,13 +607,16 @@ pub fn status(run_dir: &Path, listen: Duration) -> Result<String> {
             cpus_of_pid(h.pid),
             h.seq
         );
-        for (i, name) in shm_schema::counter_names(r).iter().enumerate() {
+        // Every named counter of the role (`shm_schema::counters`), with rates for the
+        // running ones.
+        let named = shm_schema::counter_names(r).into_iter().zip(h.counters);
+        for ((name, v), v0) in named.zip(f.counters) {
             if name.is_empty() {
                 continue;
             }
-            out += &format!(" {name}={}", h.counters[i]);
-            if dt > 0.2 && matches!(*name, "steps" | "updates" | "transitions_received") {
-                out += &format!(" ({:.1}/s)", (h.counters[i] - f.counters[i]) as f64 / dt);
+            out += &format!(" {name}={v}");
+            if dt > 0.2 && matches!(name, "steps" | "updates" | "transitions_received") {
+                out += &format!(" ({:.1}/s)", (v - v0) as f64 / dt);
             }
         }
         out += "\n";

@@ -20,7 +20,9 @@ use anyhow::{Context, Result, bail};
 use hilrm::TaskId;
 use iceoryx2::prelude::*;
 use shm_schema::process::{HeartbeatSender, RoleCtx};
-use shm_schema::{Channel, Event, EventKind, Frame, Intervention, MAX_ACT, Role, Source, frame};
+use shm_schema::{
+    Channel, Event, EventKind, Frame, Intervention, MAX_ACT, Role, Source, TeleopCounters, frame,
+};
 use simhost::task::Task;
 
 /// What an operator's screen shows (devices draw it; simulated operators ignore it).
@@ -514,11 +516,12 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
         } else {
             shm_schema::wait(&wake, idle)?;
         }
-        let c = hb.counters();
-        c[0] = teleop.steps;
-        c[1] = teleop.intervention_steps;
-        c[2] = u64::from(teleop.segments);
-        c[3] = teleop.refused;
+        *hb.counters() = TeleopCounters {
+            steps: teleop.steps,
+            intervention_steps: teleop.intervention_steps,
+            segments: u64::from(teleop.segments),
+            refused: teleop.refused,
+        };
         hb.tick()?;
     }
     Ok(())

@@ -48,7 +48,8 @@ use shm_schema::config::{Mode, WatchdogSection};
 use shm_schema::process::{HeartbeatSender, RoleCtx};
 use shm_schema::{
     ActionMsg, Channel, Command, EpisodeEnd, Event, EventKind, Facts, Frame, Heartbeat,
-    Intervention, MAX_ACT, Reason, Role, Source, StepId, Verdict, frame, intervention, now_ns,
+    Intervention, MAX_ACT, Reason, Role, Source, StepId, Verdict, WatchdogCounters, frame,
+    intervention, now_ns,
 };
 
 /// One control period of the HIL-RM tasks (`hilrm::CONTROL_DT`, 10 Hz): the default
@@ -96,8 +97,8 @@ pub fn kind_name(k: EventKind) -> &'static str {
     }
 }
 
-/// What the watchdog counted (the first eight go into its heartbeat, in
-/// `shm_schema::counter_names(Role::Watchdog)` order).
+/// What the watchdog counted (the first eight go into its heartbeat as
+/// `shm_schema::WatchdogCounters`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Stats {
     pub commands: u64,
@@ -119,17 +120,17 @@ pub struct Stats {
 }
 
 impl Stats {
-    pub fn counters(&self) -> [u64; 8] {
-        [
-            self.commands,
-            self.vetoes,
-            self.violations,
-            self.segments_refused,
-            self.holds,
-            self.missed_deadlines,
-            self.e_stops,
-            self.heartbeats_lost,
-        ]
+    pub fn counters(&self) -> WatchdogCounters {
+        WatchdogCounters {
+            commands: self.commands,
+            vetoes: self.vetoes,
+            violations: self.violations,
+            segments_refused: self.segments_refused,
+            holds: self.holds,
+            missed_deadlines: self.missed_deadlines,
+            e_stops: self.e_stops,
+            heartbeats_lost: self.heartbeats_lost,
+        }
     }
 }
 
