@@ -307,9 +307,7 @@ pub fn evaluate_checkpoint(
         .get("agent")
         .and_then(|a| a.as_table())
         .context("the run's config has no [agent] section")?;
-    // The configuration the checkpoint records; a config.toml that disagrees is refused.
-    let mut cfg = crate::runfolder::eval_config(run, ck, agent_table)?;
-    crate::validate::agent_for_task(&cfg, task)?;
+    let mut cfg = AgentConfig::from_toml_str(&agent_table.to_string())?;
     if weights == EvalWeights::Latest {
         // No averaged networks: evaluation acts with the latest ones.
         cfg.policy_average = 0.0;
