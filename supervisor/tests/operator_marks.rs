@@ -44,11 +44,7 @@ impl Loop {
             plant,
             teleop: teleop::Teleop::new(task, Box::new(op)).unwrap(),
             actor: actor::Actor::new(cfg, false, 3).unwrap(),
-            judge: watchdog::Judge::new(
-                task.spec(),
-                &WatchdogSection::default(),
-                Mode::Lockstep,
-            ),
+            judge: watchdog::Judge::new(task.spec(), &WatchdogSection::default(), Mode::Lockstep),
             pad,
             out: VecDeque::new(),
             ends: Vec::new(),
