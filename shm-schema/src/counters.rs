@@ -217,7 +217,7 @@ mod tests {
             counter_levels(Role::Actor),
             [false, false, false, true, false, false, false, false]
         );
-        assert_eq!(counter_levels(Role::Teleop)[2], true);
+        assert!(counter_levels(Role::Teleop)[2]);
         assert!(!counter_levels(Role::Watchdog).contains(&true));
         assert!(!counter_levels(Role::Simhost).contains(&true));
     }
