@@ -6,7 +6,8 @@
 //! pairs (`vdpbf16ps`), 2x the f32 kernel. `ln_silu`: LayerNorm + SiLU in intrinsics.
 
 /// `c[m][n] (+)= a[m][k] @ b[k][n]`, all row-major with row strides `lda`, `ldb`, `n`.
-/// Returns false (and does nothing) when the CPU lacks AVX-512F: the caller falls back.
+/// Returns false (and does nothing) when the CPU lacks both AVX-512F and AVX2 + FMA: the
+/// caller falls back.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn mm(
     c: &mut [f32],
@@ -48,8 +49,47 @@ pub(crate) fn mm(
         };
         return true;
     }
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has AVX2 and FMA; the slices are bounds-checked in the kernel.
+        unsafe { mm_avx2(c, acc, a, lda, b, ldb, m, k, n) };
+        return true;
+    }
     let _ = (acc, k);
     false
+}
+
+/// [`mm`] on CPUs without AVX-512 (e.g. AMD Zen 2/3): plain loops the compiler vectorises
+/// with AVX2 + FMA. Row `kk` of B is read once for all `m` rows of C (at most 16 x 256
+/// floats, in L1). Unlike `gemm`, which allocates its packing buffer on every call, it
+/// allocates nothing: the actor's decision stays allocation-free (actor/tests/alloc_free.rs).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn mm_avx2(
+    c: &mut [f32],
+    acc: bool,
+    a: &[f32],
+    lda: usize,
+    b: &[f32],
+    ldb: usize,
+    m: usize,
+    k: usize,
+    n: usize,
+) {
+    let c = &mut c[..m * n];
+    if !acc {
+        c.fill(0.0);
+    }
+    for kk in 0..k {
+        let brow = &b[kk * ldb..kk * ldb + n];
+        for (r, crow) in c.chunks_exact_mut(n).enumerate() {
+            let x = a[r * lda + kk];
+            for (o, &w) in crow.iter_mut().zip(brow) {
+                *o = x.mul_add(w, *o);
+            }
+        }
+    }
 }
 
 /// AVX-512 lane masks of a panel `width` columns wide in `V` vectors of 16 (the last ones
@@ -518,7 +558,9 @@ mod tests {
 
     #[test]
     fn matches_the_naive_product_on_every_tail() {
-        if !std::arch::is_x86_feature_detected!("avx512f") {
+        let avx2 = std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma");
+        if !std::arch::is_x86_feature_detected!("avx512f") && !avx2 {
             return; // the caller's fallback (gemm) runs there; nothing of ours to check
         }
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
