@@ -43,6 +43,21 @@ impl TaskId {
     pub fn spec(self) -> &'static TaskSpec {
         spec(self)
     }
+
+    /// How far the task has come in the state `obs` shows, as a level that rises with
+    /// progress and falls when it is undone, for the simulated operators' "no new best for
+    /// `stall_steps`" trigger and their recovery target. `None` where the dense reward is
+    /// already such a level (Pick-Cube, Open-Cabinet: reach + lift / open). Arrange-Boxes'
+    /// and Straighten-Rope's dense rewards (the appendix's) are per-step *changes*, so "no
+    /// new best" of them means "not faster than the fastest step so far": an operator
+    /// watching them stalls after `stall_steps` whatever the policy does.
+    pub fn progress_level(self, obs: &[f32]) -> Option<f32> {
+        match self {
+            TaskId::PickCube | TaskId::OpenCabinet => None,
+            TaskId::ArrangeBoxes => tasks::arrange_boxes::progress_level(obs),
+            TaskId::StraightenRope => tasks::straighten_rope::progress_level(obs),
+        }
+    }
 }
 
 /// The spec of a task: the one map from a [`TaskId`] to its facts.

@@ -104,7 +104,7 @@ pub struct SimParams {
     pub recover_gain: f32,
 }
 
-/// The named models (README: "Simulated operators").
+/// The named models (docs/operators.md, "Simulated operators").
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Preset {
     /// Reacts at the step the trigger fires and hands back at once when recovered.
@@ -327,8 +327,9 @@ impl SimOperator {
 
     /// The cue this frame gives, if any (updates the progress and deviation trackers).
     fn cue(&mut self, f: &Frame) -> Option<Cue> {
-        if f.dense_reward > self.best + self.p.progress_eps {
-            self.best = f.dense_reward;
+        let level = self.level(f);
+        if level > self.best + self.p.progress_eps {
+            self.best = level;
             self.since_best = 0;
         } else {
             self.since_best += 1;
@@ -400,8 +401,18 @@ impl SimOperator {
             .map(|i| EXIT[i])
     }
 
+    /// The progress the operator watches: the task's level where its dense reward is a
+    /// per-step change (Arrange-Boxes, Straighten-Rope: `TaskId::progress_level`), else the
+    /// dense reward (a level already).
+    fn level(&self, f: &Frame) -> f32 {
+        self.spec
+            .id
+            .progress_level(f.obs())
+            .unwrap_or(f.dense_reward)
+    }
+
     fn reset_watch(&mut self, f: &Frame) {
-        self.best = f.dense_reward;
+        self.best = self.level(f);
         self.since_best = 0;
         self.deviating = 0;
     }
@@ -473,7 +484,7 @@ impl Operator for SimOperator {
                         return false;
                     }
                     // Recovered = clearly beyond the best the policy had reached.
-                    let target = self.best.max(f.dense_reward) + self.p.recover_gain;
+                    let target = self.best.max(self.level(f)) + self.p.recover_gain;
                     self.phase = Phase::InControl {
                         since: step,
                         target,
@@ -482,7 +493,7 @@ impl Operator for SimOperator {
                 }
                 Phase::InControl { since, target } => {
                     let held = step - since;
-                    let recovered = held >= self.p.min_hold && f.dense_reward >= target;
+                    let recovered = held >= self.p.min_hold && self.level(f) >= target;
                     if !(recovered || held >= self.p.max_hold) {
                         return true;
                     }
@@ -624,6 +635,48 @@ mod tests {
             assert!(o.decide(&frame(s, 0.2, 0, Source::Intervention), &[]));
         }
         assert!(!o.decide(&frame(7, 0.4, 0, Source::Intervention), &[]));
+    }
+
+    /// An Arrange-Boxes frame: the TCP mid-workspace, box 0 `d0` m short of its pad (the
+    /// others on theirs), and the appendix's dense reward (a per-step change).
+    fn boxes_frame(step: u32, d0: f32, dense: f32, flags: u32) -> Frame {
+        let spec = *TaskId::ArrangeBoxes.spec();
+        let mut f = frame(step, dense, flags, Source::Policy);
+        f.obs_dim = spec.obs_dim() as u32;
+        let off = spec.obs_offset("p_box").unwrap();
+        for (i, t) in hilrm::tasks::arrange_boxes::TARGETS.iter().enumerate() {
+            let x = t[0] as f32 - if i == 0 { d0 } else { 0.0 };
+            for k in 0..2 {
+                let b = off + 6 * i + 3 * k;
+                f.obs[b..b + 3].copy_from_slice(&[x, t[1] as f32, 0.02]);
+            }
+        }
+        f
+    }
+
+    #[test]
+    fn on_arrange_boxes_steady_pushing_is_progress_and_standing_still_a_stall() {
+        let spec = *TaskId::ArrangeBoxes.spec();
+        let p = no_deviation(Preset::Ideal.params());
+        // Box 0 pushed 1 cm a step towards its pad: the dense reward is 0.01 every step,
+        // never a new best, but the boxes are closer every step.
+        let mut o = SimOperator::new(p, spec, 1);
+        o.decide(&boxes_frame(0, 0.2, -0.1, frame::FIRST), &[]);
+        for s in 1..15 {
+            let d0 = 0.2 - 0.01 * s as f32;
+            assert!(
+                !o.decide(&boxes_frame(s, d0, 0.01, 0), &[]),
+                "step {s}: steady pushing taken over"
+            );
+        }
+        // The boxes stand still (dense -0.1): taken over after stall_steps.
+        let mut o = SimOperator::new(p, spec, 1);
+        o.decide(&boxes_frame(0, 0.2, -0.1, frame::FIRST), &[]);
+        let first = (1..40)
+            .find(|&s| o.decide(&boxes_frame(s, 0.2, -0.1, 0), &[]))
+            .unwrap();
+        assert_eq!(first, p.stall_steps);
+        assert_eq!(o.last_cue, Some(Cue::Stall));
     }
 
     #[test]

@@ -39,3 +39,19 @@ pub const SPEC: TaskSpec = TaskSpec {
     tau_th: 0.5,
     success_reward: SUCCESS_REWARD,
 };
+
+/// The target line x = X_LINE (m), along world y (simhost's scene draws it here).
+pub const X_LINE: f64 = 0.5;
+
+/// Progress as a level: minus the mean |x - X_LINE| (m) of the rope's nodes, read from the
+/// observation (`rope_xy`). `None` for a short `obs`.
+pub fn progress_level(obs: &[f32]) -> Option<f32> {
+    let off = SPEC.obs_offset("rope_xy")?;
+    let xy = obs.get(off..off + 2 * N_NODES)?;
+    let dev: f64 = xy
+        .chunks_exact(2)
+        .map(|n| (f64::from(n[0]) - X_LINE).abs())
+        .sum::<f64>()
+        / N_NODES as f64;
+    Some(-dev as f32)
+}

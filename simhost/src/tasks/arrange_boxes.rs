@@ -96,7 +96,7 @@ pub use hilrm::tasks::arrange_boxes::SPEC;
 
 pub const N_BOXES: usize = 3;
 /// Pad centres (xy, metres); box `i` belongs on pad `i`.
-pub const TARGETS: [[f64; 2]; N_BOXES] = [[0.60, -0.15], [0.60, 0.0], [0.60, 0.15]];
+pub const TARGETS: [[f64; 2]; N_BOXES] = hilrm::tasks::arrange_boxes::TARGETS;
 /// Box half size (4 cm cubes).
 pub const HALF: f64 = 0.02;
 /// Success: box centre within this xy distance of its pad centre.

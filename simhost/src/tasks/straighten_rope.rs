@@ -69,7 +69,7 @@ pub const SEG_LEN: f64 = 0.03;
 pub const ROPE_LEN: f64 = SEG_LEN * N_SEG as f64;
 pub const ROPE_RADIUS: f64 = 0.01;
 /// The target line: x = X_LINE, along world y.
-pub const X_LINE: f64 = 0.5;
+pub const X_LINE: f64 = hilrm::tasks::straighten_rope::X_LINE;
 
 /// Success: mean node deviation from the line at most this (m) ...
 pub const SUCCESS_DEV: f64 = 0.015;
