@@ -295,7 +295,7 @@ pub enum ConfigError {
 
 impl RunConfig {
     /// Whom simhost wakes with a new frame, the one definition of the step's wake-up chain
-    /// (README, Runtime). Real time: every reader (the watchdog times the deadline from the
+    /// (docs/runtime.md, "One lockstep step: who wakes whom"). Real time: every reader (the watchdog times the deadline from the
     /// frame's arrival). Lockstep: only the next role of the chain, teleop, which wakes the
     /// actor; without an operator the actor, which answers without teleop's message and
     /// wakes teleop after its answer is out.

@@ -951,7 +951,8 @@ pub fn wait<S: Service>(l: &Listener<S>, timeout: Duration) -> Result<bool, Sche
 
 /// Called right after a notify on the control path: on a control core shared by the chain
 /// (split placement) the role just woken runs now, ahead of the caller's bookkeeping
-/// (README, Runtime: loop p50 247 -> 148 us with the hand-offs). Elsewhere it costs a syscall.
+/// (commit fd5ce21: loop p50 under load 247 -> 148 us with the hand-offs; docs/runtime.md,
+/// "One lockstep step: who wakes whom"). Elsewhere it costs a syscall.
 pub fn hand_off() {
     std::thread::yield_now();
 }

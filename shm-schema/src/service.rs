@@ -2,7 +2,8 @@
 //! event (the wake-up of a blocked role) on a futex word in the event's shared memory
 //! instead of a unix datagram socket. A wake-up is the control loop's most frequent cost
 //! (three per lockstep step), and the socket path goes through the network stack on both
-//! ends (README, Runtime: the round trip between two processes 15 -> 5 us on one core).
+//! ends (docs/experiments/2026-12-13-futex-wakeups.md: the round trip between two processes
+//! on one core 12.7-14.8 -> 6.1-6.2 us).
 //! iceoryx2's own semaphore event is no alternative: its timed wait polls (spin, then
 //! sleeps) instead of blocking. No role waits on several listeners at once (a `WaitSet`
 //! needs a file descriptor, which a futex has not).
