@@ -151,6 +151,12 @@ impl Actor {
         if in_place && v <= newest {
             return Ok(());
         }
+        // The learner's untrained weights (version 0, same normalisation) are the ones this
+        // actor was built with from the same seed: keeping the running policy keeps its
+        // random stream, so a lockstep run does not depend on when they arrive.
+        if !renormed && v == 0 && self.policy.version() == 0 && self.staged_version.is_none() {
+            return Ok(());
+        }
         match (swap, new) {
             (WeightSwap::Step, Some(w)) => self.swap(w)?,
             (WeightSwap::Step, None) => {
@@ -387,10 +393,16 @@ fn clamp_env_action(out: &mut [f32; MAX_ACT], n_cont: usize, gripper: Option<(us
 }
 
 /// The actor role's loop (process or thread).
-pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
-    let cfg = agent_config(ctx)?;
+/// The actor core a run's configuration describes (the role's loop and the in-process
+/// chain).
+pub fn actor_for(ctx: &RoleCtx) -> Result<Actor> {
     let rc = &ctx.cfg.run;
-    let mut actor = Actor::new(cfg, rc.reward == "dense", rc.seed ^ 0xac70)?;
+    Actor::new(agent_config(ctx)?, rc.reward == "dense", rc.seed ^ 0xac70)
+}
+
+pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
+    let rc = &ctx.cfg.run;
+    let mut actor = actor_for(ctx)?;
     let bus = ctx.bus::<S>()?;
     let frames = bus.subscriber::<Frame>(Channel::Frame)?;
     let ivs = bus.subscriber::<Intervention>(Channel::Intervention)?;

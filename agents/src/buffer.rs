@@ -237,7 +237,7 @@ impl MmapRing {
     }
 
     /// Appends the record in ring position `i` (0 = oldest kept) to `batch`.
-    fn copy_into(&self, i: usize, batch: &mut Batch) {
+    pub fn copy_into(&self, i: usize, batch: &mut Batch) {
         let start = (self.pushed() as usize).saturating_sub(self.capacity);
         let slot = (start + i) % self.capacity;
         let r = self.record(slot);

@@ -208,8 +208,8 @@ impl Plant {
 }
 
 /// The simhost role's loop (process or thread).
-pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
-    let rc = &ctx.cfg.run;
+/// The plant a run's `[run]` section describes (the role's loop and the in-process chain).
+pub fn plant_for(rc: &shm_schema::config::RunSection) -> Result<Plant> {
     let task: TaskId = rc.task.parse().map_err(anyhow::Error::msg)?;
     let mut env_cfg = EnvConfig::new(task, rc.seed);
     env_cfg.reward = parse_reward(&rc.reward)?;
@@ -217,9 +217,14 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     env_cfg.disturb = rc.disturb;
     env_cfg.episode_len = (rc.episode_len > 0).then_some(rc.episode_len);
     env_cfg.n_interv = (rc.n_interv > 0).then_some(rc.n_interv);
-    let mut plant = Plant::new(env_cfg, rc.run_id)?;
+    Plant::new(env_cfg, rc.run_id)
+}
+
+pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
+    let rc = &ctx.cfg.run;
+    let mut plant = plant_for(rc)?;
     // On the shared control core (split placement): ~0.07 ms of physics between offers of
-    // the core, so a weight swap does not wait a whole step (README, Runtime: weights).
+    // the core, so a weight swap does not wait a whole step (docs/runtime.md, "Weights path").
     // Elsewhere a yield could hand the core to the learner.
     if shm_schema::process::on_control_core() {
         plant.env.sim_mut().yield_every = 2;

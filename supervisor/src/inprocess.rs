@@ -1,32 +1,26 @@
-//! `gains train --in-process`: environment, agent and a simple intervention rule in one
-//! process, no IPC. For tests, debugging and comparisons with the multi-process runtime.
+//! `gains train --in-process`: the roles' cores in one thread, no IPC. Deterministic for a
+//! seed; for tests, experiments and comparisons with the multi-process runtime.
 //!
-//! Per environment step: the actor side acts (pessimistic exploration for GAINS) unless the
-//! rule has the expert in control; the transition is labelled (intervention, the step before
-//! an intervention, safety violation, success, gripper change) and stored; the learner side
-//! then runs `utd` updates once `warmup` steps are stored. Every `eval_every` steps the
-//! deterministic policy runs `eval_trials` episodes without intervention.
+//! The chain ([`crate::chain`]) runs simhost's plant, teleop's operator (rule, none or a
+//! simulated person), the actor's labelling and the watchdog's rules exactly as the processes
+//! do; the learner's core (`agents::Learner`: buffers, updates, IBRL's pre-training) takes
+//! each finished transition. Per environment step, once `warmup` steps are stored, `utd`
+//! updates; the actor takes the learner's weights every `sync_every` updates, as an
+//! asynchronous actor would. Every `eval_every` steps the deterministic policy runs
+//! `eval_trials` episodes without intervention.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use agents::{Agent, AgentConfig, Batch, Method, Mode, Policy, ReplayBuffers, Transition, flags};
+use agents::{Agent, AgentConfig, Learner, Method, Mode, Policy};
 use anyhow::{Context, Result, bail};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
+use shm_schema::Verdict;
+use shm_schema::config::{RunConfig, TeleopSection, WeightSwap};
 use simhost::{Env, EnvConfig, RewardMode, Spread, TaskId};
 
-/// The built-in "expert takes over when there is no progress" rule (HIL-RM protocol: the
-/// expert provides the action; the rule decides when).
-#[derive(Clone, Copy, Debug)]
-pub struct InterventionRule {
-    /// Steps without a new best dense reward before the expert takes over.
-    pub patience: u32,
-    /// Steps the expert keeps control.
-    pub hold: u32,
-}
+use crate::chain::Chain;
 
 #[derive(Clone, Debug)]
 pub struct TrainOptions {
@@ -37,7 +31,9 @@ pub struct TrainOptions {
     pub reward: RewardMode,
     /// How widely resets scatter the objects (training and evaluation alike).
     pub spread: Spread,
-    pub intervention: Option<InterventionRule>,
+    /// Who intervenes (`[teleop]`: rule, none, or a simulated operator), as in the
+    /// multi-process runtime.
+    pub teleop: TeleopSection,
     pub warmup: u64,
     pub utd: u32,
     pub eval_every: u64,
@@ -166,11 +162,11 @@ pub fn agent_config_for(
     // the sparse +10 reaches an episode's first steps through the target critics, one
     // Polyak lag (~1 / tau updates) per step back. With 0.01, Pick-Cube under the
     // inconsistent operator: twelve seeds 82 % at 4k, 90 % at 5k (100 trials each) against six
-    // seeds 48 % and 83.5 % with 0.005 (README, "Polyak rate").
+    // seeds 48 % and 83.5 % with 0.005 (docs/experiments/2026-12-14-polyak-rate.md).
     cfg.polyak_tau = 0.01;
     // Not in the paper: evaluation acts with an average of the actor's recent weights
     // (`AgentConfig::policy_average`), since the latest policy swings by 10-20 points
-    // between snapshots 100 env steps apart (README, "The averaged policy").
+    // between snapshots 100 env steps apart (docs/experiments/2026-12-14-averaged-policy.md).
     cfg.policy_average = 0.001;
     cfg.online_capacity = 200_000;
     cfg.intervention_capacity = 200_000;
@@ -307,7 +303,9 @@ pub fn evaluate_checkpoint(
         .get("agent")
         .and_then(|a| a.as_table())
         .context("the run's config has no [agent] section")?;
-    let mut cfg = AgentConfig::from_toml_str(&agent_table.to_string())?;
+    // The configuration the checkpoint records; a config.toml that disagrees is refused.
+    let mut cfg = crate::runfolder::eval_config(run, ck, agent_table)?;
+    crate::validate::agent_for_task(&cfg, task)?;
     if weights == EvalWeights::Latest {
         // No averaged networks: evaluation acts with the latest ones.
         cfg.policy_average = 0.0;
@@ -537,29 +535,28 @@ fn evaluate_with(
     })
 }
 
-/// A transition held back one step: whether the next step starts an intervention decides
-/// its PRE_INTERVENTION label.
-struct Pending {
-    obs: Vec<f32>,
-    action: Vec<f32>,
-    gripper: u32,
-    reward: f32,
-    done: bool,
-    next_obs: Vec<f32>,
-    flags: u32,
-}
-
-fn store(buffers: &mut ReplayBuffers, p: &Pending) -> Result<()> {
-    buffers.push(&Transition {
-        obs: &p.obs,
-        action: &p.action,
-        gripper: p.gripper,
-        reward: p.reward,
-        done: p.done,
-        next_obs: &p.next_obs,
-        flags: p.flags,
-    })?;
-    Ok(())
+/// The chain's `[run]` configuration for these options (lockstep, the run's own id).
+fn run_config(opt: &TrainOptions) -> RunConfig {
+    let mut rc = RunConfig::default();
+    rc.run.task = opt.task.name().into();
+    rc.run.method = opt.method.as_str().into();
+    rc.run.seed = opt.seed;
+    rc.run.steps = opt.steps;
+    rc.run.mode = shm_schema::config::Mode::Lockstep;
+    rc.run.reward = match opt.reward {
+        RewardMode::Sparse => "sparse",
+        RewardMode::SparseTimePenalty => "sparse-time-penalty",
+        RewardMode::Dense => "dense",
+    }
+    .into();
+    rc.run.spread = opt.spread.name().into();
+    // Fixed, so a seed replays the same frames (the id is in every message).
+    rc.run.run_id = opt.seed ^ 0x1_0000_0000;
+    rc.teleop = opt.teleop.clone();
+    rc.agent = toml::from_str(&opt.agent.to_toml_string().unwrap_or_default()).unwrap_or_default();
+    rc.learner.warmup = opt.warmup;
+    rc.learner.utd = opt.utd;
+    rc
 }
 
 pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result<TrainReport> {
@@ -567,11 +564,7 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
         bail!("--steps must be positive");
     }
     std::fs::create_dir_all(&opt.out).with_context(|| format!("creating {}", opt.out.display()))?;
-    let mut env_cfg = EnvConfig::new(opt.task, opt.seed);
-    env_cfg.reward = opt.reward;
-    env_cfg.spread = opt.spread;
-    let mut env = Env::new(env_cfg)?;
-    let spec = *env.spec();
+    let spec = *opt.task.spec();
     let n_cont = spec.action.continuous.len();
     // The agent's continuous components: the leading ones of the task's.
     let driven = opt.agent.act_dim;
@@ -580,14 +573,16 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
         "[agent] act_dim = {driven}, but {} has {n_cont} continuous action components",
         opt.task.name()
     );
-    let mut agent = Agent::new(&opt.agent)?;
-    let buf_dir = opt.out.join("buffers");
     // A fresh run: stale buffers from an earlier run in the same folder would mix in.
-    let _ = std::fs::remove_dir_all(&buf_dir);
-    let mut buffers = ReplayBuffers::open(&buf_dir, &opt.agent)?;
-    let mut rng = ChaCha8Rng::seed_from_u64(opt.seed ^ 0x5EED);
-    let mut batch = Batch::default();
-    let mut action = vec![0.0f32; spec.action.dim()];
+    let _ = std::fs::remove_dir_all(opt.out.join("buffers"));
+    let rc = run_config(opt);
+    // The learner's core (buffers, updates, IBRL's pre-training) and the chain of the
+    // other roles' cores, as the processes run them.
+    let mut learner = Learner::open(&opt.out, &opt.agent)?;
+    // Updates start at `warmup` steps, however few that is (the processes' learner waits
+    // for a batch as well).
+    learner.min_transitions = 1;
+    let mut chain = Chain::new(&rc, &opt.out)?;
     write_config(opt, &opt.agent)?;
     let mut eval_csv = std::fs::File::create(opt.out.join("eval.csv"))?;
     writeln!(
@@ -598,221 +593,166 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
     writeln!(metrics, "{METRICS_HEADER}")?;
 
     let start = Instant::now();
-    let (mut steps, mut updates, mut episodes, mut interv_steps, mut violations) =
-        (0u64, 0u64, 0u64, 0u64, 0u64);
+    let (mut updates, mut interv_steps, mut violations) = (0u64, 0u64, 0u64);
     let mut curve = Vec::new();
-    // One transition held back, its buffers reused step to step.
-    let mut pending = Pending {
-        obs: vec![0.0; spec.obs_dim()],
-        action: vec![0.0; driven],
-        gripper: 0,
-        reward: 0.0,
-        done: false,
-        next_obs: vec![0.0; spec.obs_dim()],
-        flags: 0,
-    };
-    let mut has_pending = false;
-    let mut policy = snapshot_policy(&agent, opt.seed, Mode::Explore)?;
-    let mut policy_version = 0u64;
+    let mut out = std::collections::VecDeque::new();
+    let mut synced = 0u64;
     let mut last = agents::UpdateStats::default();
     let mut ep_return = 0.0f64;
     let mut win = Window::default();
     let mut obs_stats = ObsStats::default();
-    while steps < opt.steps {
-        let mut obs = env.reset().to_vec();
-        policy.new_episode();
-        episodes += 1;
-        let (mut best, mut since_best, mut segments, mut hold_left) = (f32::MIN, 0u32, 0u32, 0u32);
-        let mut last_discrete = 0.0f32;
-        loop {
-            // Intervention rule, decided before acting.
-            let mut intervening = hold_left > 0;
-            if let Some(rule) = opt.intervention.filter(|_| !intervening)
-                && since_best >= rule.patience
-                && segments < spec.n_interv
-            {
-                segments += 1;
-                hold_left = rule.hold;
-                since_best = 0;
-                intervening = true;
-            }
-            if has_pending {
-                let p = &mut pending;
-                if intervening && p.flags & flags::INTERVENTION == 0 && !p.done {
-                    p.flags |= flags::PRE_INTERVENTION;
-                }
-                store(&mut buffers, p)?;
-            }
-            if intervening {
-                env.expert_action(&mut action);
-                hold_left -= 1;
-                interv_steps += 1;
-            } else {
-                if updates >= policy_version + opt.sync_every {
-                    policy.set_weights(agent.weights()?)?;
-                    policy_version = updates;
-                }
-                let d = policy.act(&obs, Mode::Explore)?;
-                to_env_action(&d, &mut action);
-                win.policy_steps += 1;
-                win.grip_close += u64::from(d.gripper == Some(1));
-            }
-            let o = env.step(&action)?;
-            steps += 1;
-            win.steps += 1;
-            win.interv_steps += u64::from(intervening);
-            agent.count_env_steps(1);
-            ep_return += f64::from(o.reward);
-            if o.terminated || o.truncated {
-                win.returns += ep_return;
-                win.episodes += 1;
-                win.successes += u32::from(o.success);
-                win.violations += u32::from(o.violation.is_some());
-                ep_return = 0.0;
-            }
-            if o.dense_reward > best + 1e-3 {
-                best = o.dense_reward;
-                since_best = 0;
-            } else {
-                since_best += 1;
-            }
-            let mut f = 0;
-            if intervening {
-                f |= flags::INTERVENTION;
-            }
-            if o.success {
-                f |= flags::SUCCESS;
-            }
-            if o.violation.is_some() {
-                f |= flags::SAFETY_VIOLATION;
+    let discrete = spec.action.discrete.is_some();
+    while chain.plant.steps < opt.steps {
+        // The actor takes the learner's weights every `sync_every` updates.
+        if updates >= synced + opt.sync_every {
+            chain
+                .actor
+                .offer_weights(&learner::weights_blob(&learner)?, WeightSwap::Step)?;
+            synced = updates;
+        }
+        let c = chain.cycle(&mut out)?;
+        for t in out.drain(..) {
+            learner::store(&mut learner, &t)?;
+        }
+        let verdict = Verdict::from_u32(c.command.verdict);
+        if matches!(verdict, Some(Verdict::Terminate | Verdict::Reset)) {
+            // The watchdog ended the episode at this frame (its last).
+            let reason = shm_schema::Reason::from_u32(c.command.reason);
+            let violated = reason.is_violation();
+            if violated {
+                // The last step's reward is a broken rule's (the frame carries its task part).
+                let r = hilrm::step_reward(
+                    opt.reward,
+                    spec.success_reward,
+                    false,
+                    // `step_reward` only asks whether a rule was broken.
+                    Some(hilrm::Violation::WorkspaceExit),
+                    c.frame.dense_reward,
+                );
+                ep_return += f64::from(r.reward - c.frame.reward);
                 violations += 1;
             }
-            let discrete = if spec.action.discrete.is_some() {
-                action[n_cont]
-            } else {
-                0.0
+            let success = match verdict {
+                Some(Verdict::Reset) => c.frame.has(shm_schema::frame::SUCCESS),
+                _ => reason.terminated_as() == shm_schema::EpisodeEnd::Success,
             };
-            if discrete != last_discrete {
-                f |= flags::GRIPPER_CHANGED;
+            win.returns += ep_return;
+            win.episodes += 1;
+            win.successes += u32::from(success);
+            win.violations += u32::from(violated);
+            ep_return = 0.0;
+        }
+        if !c.stepped {
+            continue;
+        }
+        let now = chain.plant.frame;
+        let steps = chain.plant.steps;
+        let intervening = now.applied_source == shm_schema::Source::Intervention as u32;
+        win.steps += 1;
+        win.interv_steps += u64::from(intervening);
+        interv_steps += u64::from(intervening);
+        if now.applied_source == shm_schema::Source::Policy as u32 {
+            win.policy_steps += 1;
+            win.grip_close += u64::from(discrete && c.action.policy[n_cont] == 1.0);
+        }
+        ep_return += f64::from(now.reward);
+        if opt.obs_norm && steps <= opt.warmup {
+            obs_stats.add(now.obs());
+            if steps == opt.warmup.max(1) {
+                let (shift, scale) = obs_stats.shift_scale();
+                learner.agent.set_obs_normalization(shift, scale)?;
+                chain
+                    .actor
+                    .offer_weights(&learner::weights_blob(&learner)?, WeightSwap::Step)?;
+                write_config(opt, learner.agent.config())?;
             }
-            last_discrete = discrete;
-            // The buffer stores the task reward alone (`hilrm::step_reward`); the agent adds
-            // the -1 penalties from the flags (so methods that treat them differently, e.g.
-            // RLIF, can).
-            let task_reward = o.task_reward;
-            pending.obs.copy_from_slice(&obs);
-            pending.action.copy_from_slice(&action[..driven]);
-            pending.gripper = discrete as u32;
-            pending.reward = task_reward;
-            // Dense rewards pay every step the cube stays lifted: ending the return at a
-            // success would teach the agent to hover below it. Bootstrap through success
-            // there; sparse +10 successes are terminal as in the paper.
-            pending.done =
-                o.violation.is_some() || (o.terminated && opt.reward != RewardMode::Dense);
-            pending.next_obs.copy_from_slice(env.obs());
-            pending.flags = f;
-            has_pending = true;
-            obs.copy_from_slice(env.obs());
-
-            if opt.obs_norm && steps <= opt.warmup {
-                obs_stats.add(&obs);
-                if steps == opt.warmup.max(1) {
-                    let (shift, scale) = obs_stats.shift_scale();
-                    agent.set_obs_normalization(shift, scale)?;
-                    policy = snapshot_policy(&agent, opt.seed ^ 0x0B5, Mode::Explore)?;
-                    write_config(opt, agent.config())?;
-                }
-            }
-            if steps >= opt.warmup {
-                for _ in 0..opt.utd {
-                    buffers.sample(&mut rng, opt.agent.batch_size, &mut batch)?;
-                    last = agent.update(&batch)?;
+        }
+        if steps >= opt.warmup {
+            for _ in 0..opt.utd {
+                if let Some(st) = learner.train_step()? {
+                    last = st;
                     win.add_update(&last);
                     updates += 1;
                 }
             }
-            if steps % opt.eval_every == 0 || steps == opt.steps {
-                let (sr, vr, len) = evaluate(
-                    &agent,
-                    opt.task,
-                    opt.spread,
-                    opt.seed.wrapping_add(1_000_003),
-                    opt.eval_trials,
-                )?;
-                let eps = f64::from(win.episodes.max(1));
-                let p = EvalPoint {
-                    env_steps: steps,
-                    train_return: win.returns / eps,
-                    updates,
-                    success_rate: sr,
-                    violation_rate: vr,
-                    mean_episode_len: len,
-                    wall_s: start.elapsed().as_secs_f64(),
-                    train_episodes: win.episodes,
-                    train_success_rate: f64::from(win.successes) / eps,
-                    train_violation_rate: f64::from(win.violations) / eps,
-                    intervention_ratio: win.interv_steps as f64 / win.steps.max(1) as f64,
-                    grip_close_rate: win.grip_close as f64 / win.policy_steps.max(1) as f64,
-                    critic_loss: win.mean(win.critic_loss),
-                    gripper_loss: win.mean(win.gripper_loss),
-                    actor_loss: win.mean(win.actor_loss),
-                    log_pi: win.mean(win.log_pi),
-                    target_mean: win.mean(win.target_mean),
-                    alpha: last.alpha,
-                };
-                writeln!(
-                    eval_csv,
-                    "{},{},{:.3},{:.4},{:.4},{:.2},{:.1}",
-                    p.env_steps,
-                    p.updates,
-                    p.train_return,
-                    p.success_rate,
-                    p.violation_rate,
-                    p.mean_episode_len,
-                    p.wall_s
-                )?;
-                writeln!(
-                    metrics,
-                    "{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.4},{:.4},{:.4},{:.3},{:.3},{:.5},{:.4},{:.4},{:.2},{:.1}",
-                    p.env_steps,
-                    p.updates,
-                    p.train_episodes,
-                    p.train_return,
-                    p.train_success_rate,
-                    p.train_violation_rate,
-                    p.intervention_ratio,
-                    p.grip_close_rate,
-                    p.critic_loss,
-                    p.gripper_loss,
-                    p.actor_loss,
-                    p.log_pi,
-                    p.target_mean,
-                    p.alpha,
-                    p.success_rate,
-                    p.violation_rate,
-                    p.mean_episode_len,
-                    p.wall_s
-                )?;
-                win = Window::default();
-                progress(&p);
-                curve.push(p);
-            }
-            if o.terminated || o.truncated || steps >= opt.steps {
-                break;
-            }
+        }
+        if steps % opt.eval_every == 0 || steps == opt.steps {
+            let (sr, vr, len) = evaluate(
+                &learner.agent,
+                opt.task,
+                opt.spread,
+                opt.seed.wrapping_add(1_000_003),
+                opt.eval_trials,
+            )?;
+            let eps = f64::from(win.episodes.max(1));
+            let p = EvalPoint {
+                env_steps: steps,
+                train_return: win.returns / eps,
+                updates,
+                success_rate: sr,
+                violation_rate: vr,
+                mean_episode_len: len,
+                wall_s: start.elapsed().as_secs_f64(),
+                train_episodes: win.episodes,
+                train_success_rate: f64::from(win.successes) / eps,
+                train_violation_rate: f64::from(win.violations) / eps,
+                intervention_ratio: win.interv_steps as f64 / win.steps.max(1) as f64,
+                grip_close_rate: win.grip_close as f64 / win.policy_steps.max(1) as f64,
+                critic_loss: win.mean(win.critic_loss),
+                gripper_loss: win.mean(win.gripper_loss),
+                actor_loss: win.mean(win.actor_loss),
+                log_pi: win.mean(win.log_pi),
+                target_mean: win.mean(win.target_mean),
+                alpha: last.alpha,
+            };
+            writeln!(
+                eval_csv,
+                "{},{},{:.3},{:.4},{:.4},{:.2},{:.1}",
+                p.env_steps,
+                p.updates,
+                p.train_return,
+                p.success_rate,
+                p.violation_rate,
+                p.mean_episode_len,
+                p.wall_s
+            )?;
+            writeln!(
+                metrics,
+                "{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.4},{:.4},{:.4},{:.3},{:.3},{:.5},{:.4},{:.4},{:.2},{:.1}",
+                p.env_steps,
+                p.updates,
+                p.train_episodes,
+                p.train_return,
+                p.train_success_rate,
+                p.train_violation_rate,
+                p.intervention_ratio,
+                p.grip_close_rate,
+                p.critic_loss,
+                p.gripper_loss,
+                p.actor_loss,
+                p.log_pi,
+                p.target_mean,
+                p.alpha,
+                p.success_rate,
+                p.violation_rate,
+                p.mean_episode_len,
+                p.wall_s
+            )?;
+            win = Window::default();
+            progress(&p);
+            curve.push(p);
         }
     }
-    if has_pending {
-        store(&mut buffers, &pending)?;
-    }
-    save_checkpoint(&agent, &opt.out)?;
+    chain.flush()?;
+    let steps = chain.plant.steps;
+    learner.checkpoint()?;
     Ok(TrainReport {
         task: opt.task.name().into(),
         method: opt.method.as_str().into(),
         seed: opt.seed,
         env_steps: steps,
         updates,
-        episodes,
+        episodes: chain.plant.episodes,
         intervention_ratio: interv_steps as f64 / steps as f64,
         violations,
         final_success_rate: curve.last().map_or(0.0, |p| p.success_rate),
@@ -837,10 +777,13 @@ fn write_config(opt: &TrainOptions, agent: &AgentConfig) -> Result<()> {
         opt.steps,
         opt.reward,
         opt.spread,
-        opt.intervention.map_or("none".into(), |r| format!(
-            "rule(patience {}, hold {})",
-            r.patience, r.hold
-        )),
+        match opt.teleop.operator.as_str() {
+            "rule" => format!(
+                "rule(patience {}, hold {})",
+                opt.teleop.patience, opt.teleop.hold
+            ),
+            other => other.to_string(),
+        },
         opt.warmup,
         opt.utd,
         opt.eval_every,
@@ -851,13 +794,6 @@ fn write_config(opt: &TrainOptions, agent: &AgentConfig) -> Result<()> {
     let path = opt.out.join("config.toml");
     std::fs::write(&path, train + &agent.to_toml_string()?)
         .with_context(|| format!("writing {}", path.display()))
-}
-
-fn save_checkpoint(agent: &Agent, out: &Path) -> Result<()> {
-    let dir = out.join("checkpoints");
-    std::fs::create_dir_all(&dir)?;
-    agent.save(&dir.join("latest.safetensors"))?;
-    Ok(())
 }
 
 #[cfg(test)]

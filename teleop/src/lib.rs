@@ -333,6 +333,11 @@ impl Teleop {
         self.segments
     }
 
+    /// Whether a person drives the operator (keyboard, gamepad).
+    pub fn interactive(&self) -> bool {
+        self.operator.interactive()
+    }
+
     pub fn status(&self) -> &Status {
         &self.status
     }
@@ -467,16 +472,21 @@ impl Teleop {
 }
 
 /// The teleop role's loop (process or thread).
-pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
+/// The teleop core a run's configuration describes, logging to `<run>/operator.csv` (the
+/// role's loop and the in-process chain).
+pub fn teleop_for(ctx: &RoleCtx) -> Result<Teleop> {
     let task: TaskId = ctx.cfg.run.task.parse().map_err(anyhow::Error::msg)?;
     let operator = operator_from_config(ctx)?;
-    let interactive = operator.interactive();
-    let device_source = device_source(&ctx.cfg.teleop)?;
     let log = OperatorLog::create(&ctx.run_dir.join("operator.csv"))?;
-    let mut teleop = Teleop::new(task, operator)?
-        .with_device_source(device_source)
+    Ok(Teleop::new(task, operator)?
+        .with_device_source(device_source(&ctx.cfg.teleop)?)
         .with_realtime(ctx.cfg.run.mode == shm_schema::config::Mode::Realtime)
-        .with_log(log);
+        .with_log(log))
+}
+
+pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
+    let mut teleop = teleop_for(ctx)?;
+    let interactive = teleop.interactive();
     let bus = ctx.bus::<S>()?;
     let frames = bus.subscriber::<Frame>(Channel::Frame)?;
     let events = bus.subscriber::<Event>(Channel::Events)?;
