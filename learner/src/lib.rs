@@ -17,6 +17,43 @@ use shm_schema::{Channel, LearnerCounters, Role, TransitionMsg, now_ns};
 /// Updates done between two drains of the transition queue.
 const UPDATES_PER_DRAIN: u64 = 4;
 
+/// Set (to "1") by the supervisor when the run has made progress a learner must resume
+/// from (a checkpoint was on disk, or a learner of this run wrote one).
+pub const EXPECT_CHECKPOINT_ENV: &str = "GAINS_EXPECT_CHECKPOINT";
+
+/// The largest `updates` value `metrics.csv` already records (its first column).
+fn recorded_updates(path: &std::path::Path) -> Option<u64> {
+    let text = std::fs::read_to_string(path).ok()?;
+    text.lines()
+        .skip(1)
+        .filter_map(|l| l.split(',').next()?.trim().parse::<u64>().ok())
+        .max()
+}
+
+/// A learner never starts over from random weights in a run that has made progress: with
+/// the checkpoint gone, while `metrics.csv` records updates or the supervisor says a
+/// checkpoint was written, it stops with a [`shm_schema::process::Fatal`] error.
+fn refuse_to_start_over(ctx: &RoleCtx) -> Result<()> {
+    let ck = ctx.run_dir.join("checkpoints").join("latest.safetensors");
+    if ck.exists() {
+        return Ok(());
+    }
+    let recorded = recorded_updates(&ctx.run_dir.join("metrics.csv")).filter(|&u| u > 0);
+    let expected = std::env::var_os(EXPECT_CHECKPOINT_ENV).is_some_and(|v| v == "1");
+    let why = match (recorded, expected) {
+        (Some(u), _) => format!("metrics.csv records {u} updates"),
+        (None, true) => "a learner of this run wrote checkpoints".to_string(),
+        (None, false) => return Ok(()),
+    };
+    Err(shm_schema::process::Fatal(format!(
+        "{} is missing, but the run has made progress ({why}): the learner does not start \
+         over from random weights. Restore the checkpoint, or start a new run (gains train \
+         --overwrite moves this one aside)",
+        ck.display()
+    ))
+    .into())
+}
+
 /// Words of [`write_weights_blob`]'s blob.
 pub fn weights_blob_len(learner: &Learner) -> usize {
     2 * learner.agent.config().obs_dim + learner.agent.flat_len()
@@ -45,6 +82,15 @@ pub fn write_weights_blob(learner: &Learner, out: &mut [MaybeUninit<f32>]) -> Re
     Ok(())
 }
 
+/// [`write_weights_blob`] into a new vector: the in-process chain's weights channel.
+pub fn weights_blob(learner: &Learner) -> Result<Vec<f32>> {
+    let mut v = vec![MaybeUninit::<f32>::uninit(); weights_blob_len(learner)];
+    write_weights_blob(learner, &mut v)?;
+    // SAFETY: write_weights_blob returned Ok, so it wrote every element (the normalisation,
+    // then `Agent::write_flat`, which fills its whole slice or fails).
+    Ok(v.into_iter().map(|x| unsafe { x.assume_init() }).collect())
+}
+
 /// Writes the fitted normalisation into `[agent]` of the run's config.toml (atomically), so
 /// restarted processes and `gains eval` use it too.
 fn persist_normalisation(ctx: &RoleCtx, learner: &Learner) -> Result<()> {
@@ -66,8 +112,9 @@ fn persist_normalisation(ctx: &RoleCtx, learner: &Learner) -> Result<()> {
     Ok(())
 }
 
-/// Stores one received transition in the buffers.
-fn store(learner: &mut Learner, t: &TransitionMsg) -> Result<()> {
+/// Stores one received transition in the buffers (the role's loop and the in-process
+/// chain).
+pub fn store(learner: &mut Learner, t: &TransitionMsg) -> Result<()> {
     let od = t.obs_dim as usize;
     learner.observe(&Transition {
         obs: &t.obs[..od],
@@ -91,7 +138,15 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     let cfg = actor::agent_config(ctx)?;
     let lc = &ctx.cfg.learner;
     let warmup = effective_warmup(lc.warmup, cfg.batch_size);
-    let mut learner = Learner::open(&ctx.run_dir, &cfg).context("opening the learner")?;
+    refuse_to_start_over(ctx)?;
+    let mut learner = match Learner::open(&ctx.run_dir, &cfg) {
+        Ok(l) => l,
+        // A checkpoint that is refused now is refused after any restart too.
+        Err(e @ agents::Error::Checkpoint { .. }) => {
+            return Err(shm_schema::process::Fatal(format!("opening the learner: {e}")).into());
+        }
+        Err(e) => return Err(e).context("opening the learner"),
+    };
     let resumed = learner.agent.counters();
     tracing::info!(
         updates = resumed.updates,
@@ -107,6 +162,9 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     let mut hb = HeartbeatSender::new(&bus, Role::Learner, ctx.cfg.run.run_id)?;
     let metrics_path = ctx.run_dir.join("metrics.csv");
     let new_file = !metrics_path.exists();
+    // Rows past the checkpoint a restarted learner resumes from are not written twice:
+    // update numbers in metrics.csv only go up.
+    let mut logged = recorded_updates(&metrics_path).unwrap_or(0);
     let mut metrics = std::io::BufWriter::new(
         std::fs::OpenOptions::new()
             .create(true)
@@ -216,7 +274,8 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
             };
             did += 1;
             let u = learner.agent.counters().updates;
-            if u % 50 == 0 {
+            if u % 50 == 0 && u > logged {
+                logged = u;
                 writeln!(
                     metrics,
                     "{u},{},{:.5},{:.5},{:.5},{:.5},{rate:.1},{}",

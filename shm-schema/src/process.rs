@@ -99,16 +99,38 @@ impl<S: Service> HeartbeatSender<S> {
     }
 }
 
+/// Exit status of a role that failed in a way no restart can mend (a [`Fatal`] error): the
+/// supervisor stops the run at once with the role's last error line instead of restarting it.
+pub const EXIT_FATAL: i32 = 3;
+
+/// An error that restarting the role would only repeat (e.g. a learner whose run has made
+/// progress but whose checkpoint is gone): [`main`] exits with [`EXIT_FATAL`].
+#[derive(Debug)]
+pub struct Fatal(pub String);
+
+impl std::fmt::Display for Fatal {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for Fatal {}
+
 /// `main` of a role's process: `<binary> --run DIR`. Loads `DIR/config.toml`, logs to
 /// `DIR/logs/<role>.log`, turns SIGINT / SIGTERM into the stop flag, runs the role, and
-/// exits non-zero (with the error in the log and on stderr) if it fails.
+/// exits non-zero (with the error in the log and on stderr) if it fails: [`EXIT_FATAL`] for
+/// a [`Fatal`] error, 1 for any other.
 pub fn main(role: Role, run: fn(&RoleCtx) -> anyhow::Result<()>) -> ! {
     let code = match main_inner(role, run) {
         Ok(()) => 0,
         Err(e) => {
             tracing::error!("{e:#}");
             eprintln!("gains-{}: {e:#}", role.name());
-            1
+            if e.downcast_ref::<Fatal>().is_some() {
+                EXIT_FATAL
+            } else {
+                1
+            }
         }
     };
     std::process::exit(code)

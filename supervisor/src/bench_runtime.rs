@@ -208,6 +208,7 @@ fn supervised(cfg: RunConfig, dir: &Path, skip: u64) -> Result<(f64, u64, f64)> 
                 seen.lock().expect("not poisoned").see(h, skip);
             }
         })),
+        steps_done: 0,
     })?;
     if summary.stopped_because != "steps reached" {
         bail!(

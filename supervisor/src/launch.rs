@@ -134,6 +134,8 @@ pub struct RunSummary {
     pub placement: Option<Placement>,
     pub wall_s: f64,
     pub stopped_because: String,
+    /// Environment steps the run had before this session (`gains train --resume`).
+    pub resumed_from_steps: u64,
 }
 
 /// A supervision-tick callback: the latest heartbeats, and the pid of each role's process.
@@ -158,6 +160,9 @@ pub struct Supervise {
     pub stop: Arc<AtomicBool>,
     /// Called on every supervision tick (tests kill processes from here).
     pub on_tick: Option<Box<TickFn>>,
+    /// Environment steps a resumed run's checkpoint already holds: the run ends when these
+    /// and this session's reach `[run] steps`.
+    pub steps_done: u64,
 }
 
 /// CPUs process `pid` may run on (0 = this one), ascending.
@@ -265,15 +270,17 @@ fn spawn(
     role: Role,
     nice: i32,
     cpus: Option<&[usize]>,
+    expect_checkpoint: bool,
 ) -> Result<Child> {
     let bin = role_binary(bin_dir, role)?;
     let logs = run_dir.join("logs");
     std::fs::create_dir_all(&logs)?;
-    let out = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(logs.join(format!("{}.stderr", role.name())))?;
+    let out = crate::runfolder::open_nofollow(&logs.join(format!("{}.stderr", role.name())), true)?;
     let mut cmd = Command::new(&bin);
+    if role == Role::Learner && expect_checkpoint {
+        // The run has made progress: a learner without its checkpoint must not start over.
+        cmd.env(learner::EXPECT_CHECKPOINT_ENV, "1");
+    }
     cmd.arg("--run")
         .arg(run_dir)
         // Whom a keyboard operator's quit key signals (raw mode turns Ctrl-C into a key).
@@ -374,7 +381,13 @@ pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
             "cleaned the shared memory of {cleaned} dead node(s) from an earlier run"
         ));
     }
-    std::fs::write(s.run_dir.join("config.toml"), s.cfg.to_toml())?;
+    crate::runfolder::write_nofollow(&s.run_dir.join("config.toml"), s.cfg.to_toml())?;
+    // A checkpoint on disk, or one seen written: from then on a learner must resume from it.
+    let mut checkpointed = s
+        .run_dir
+        .join("checkpoints")
+        .join("latest.safetensors")
+        .exists();
     for r in START_ORDER {
         role_binary(&s.bin_dir, r)?;
     }
@@ -410,13 +423,21 @@ pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
                     0
                 };
                 let cpus = placement.as_ref().map(|pl| pl.cpus(p.role));
-                p.child = Some(spawn(&s.bin_dir, &s.run_dir, p.role, nice, cpus)?);
+                p.child = Some(spawn(
+                    &s.bin_dir,
+                    &s.run_dir,
+                    p.role,
+                    nice,
+                    cpus,
+                    checkpointed,
+                )?);
                 p.starts += 1;
                 p.next_start = None;
             }
         }
         std::thread::sleep(Duration::from_millis(20));
         beats.drain(&beats_sub, s.cfg.run.run_id)?;
+        checkpointed |= beats.totals::<LearnerCounters>().checkpoints > 0;
         // Reap at once: a zombie keeps its node lock and looks alive to iceoryx2.
         for p in procs.iter_mut() {
             let Some(c) = &mut p.child else { continue };
@@ -437,7 +458,14 @@ pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
                 if s.progress == Progress::Terminal {
                     eprintln!("gains: {} exited ({status})", p.role.name());
                 }
-                if p.restarts.len() as u32 >= sc.max_restarts {
+                if status.code() == Some(shm_schema::process::EXIT_FATAL) {
+                    // Restarting cannot help (the role said so): stop with its reason.
+                    failed = Some(format!(
+                        "{} cannot continue: {}",
+                        p.role.name(),
+                        last_error(&s.run_dir, p.role)
+                    ));
+                } else if p.restarts.len() as u32 >= sc.max_restarts {
                     failed = Some(format!(
                         "{} crashed {} times within {} s",
                         p.role.name(),
@@ -471,7 +499,7 @@ pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
             last_print = Instant::now();
             s.say(&progress_line(&beats, t0.elapsed().as_secs_f64()));
         }
-        if steps >= s.cfg.run.steps {
+        if s.steps_done + steps >= s.cfg.run.steps {
             stopped_because = "steps reached".into();
             break;
         }
@@ -511,9 +539,10 @@ pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
         placement,
         wall_s: t0.elapsed().as_secs_f64(),
         stopped_because,
+        resumed_from_steps: s.steps_done,
     };
-    std::fs::write(
-        s.run_dir.join("summary.json"),
+    crate::runfolder::write_nofollow(
+        &s.run_dir.join("summary.json"),
         serde_json::to_string_pretty(&summary)?,
     )?;
     if let Some(f) = failed {
@@ -524,13 +553,25 @@ pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
 
 fn tracing_line(run_dir: &Path, msg: &str) {
     use std::io::Write;
-    if let Ok(mut f) = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(run_dir.join("logs").join("supervisor.log"))
+    if let Ok(mut f) =
+        crate::runfolder::open_nofollow(&run_dir.join("logs").join("supervisor.log"), true)
     {
         let _ = writeln!(f, "{} {msg}", shm_schema::now_ns());
     }
+}
+
+/// The last line a role wrote to `logs/<role>.stderr` (its error, when it failed).
+fn last_error(run_dir: &Path, role: Role) -> String {
+    let path = run_dir.join("logs").join(format!("{}.stderr", role.name()));
+    std::fs::read_to_string(&path)
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .rev()
+                .find(|l| !l.trim().is_empty())
+                .map(String::from)
+        })
+        .unwrap_or_else(|| format!("see {}", path.display()))
 }
 
 impl Supervise {

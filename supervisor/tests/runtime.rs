@@ -6,7 +6,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use shm_schema::config::RunConfig;
-use shm_schema::{Bus, Channel, Frame, Heartbeat, Role, frame};
+use shm_schema::{ActorCounters, Bus, Channel, Frame, Heartbeat, LearnerCounters, Role, frame};
 
 mod common;
 use common::Cleanup;
@@ -111,8 +111,13 @@ fn wait_beats(
     }
 }
 
-fn counter(b: &[Option<Heartbeat>; 5], r: Role, i: usize) -> u64 {
-    b[r as usize].map_or(0, |h| h.counters[i])
+/// The actor's and the learner's counters in the latest beats (zeros before the first).
+fn actor(b: &[Option<Heartbeat>; 5]) -> ActorCounters {
+    b[Role::Actor as usize].map_or_else(Default::default, |h| h.counters_of())
+}
+
+fn learner(b: &[Option<Heartbeat>; 5]) -> LearnerCounters {
+    b[Role::Learner as usize].map_or_else(Default::default, |h| h.counters_of())
 }
 
 fn pid(b: &[Option<Heartbeat>; 5], r: Role) -> u32 {
@@ -242,11 +247,11 @@ fn every_killed_process_is_restarted_and_the_run_finishes() {
     let mut beats = [None; 5];
     // The learner must have a checkpoint to resume from before it is killed.
     wait_beats(&bus, &sub, &mut beats, &mut child, "a checkpoint", |b| {
-        counter(b, Role::Learner, 4) >= 1 && Role::ALL.iter().all(|r| b[*r as usize].is_some())
+        learner(b).checkpoints >= 1 && Role::ALL.iter().all(|r| b[*r as usize].is_some())
     });
     for role in [Role::Simhost, Role::Actor, Role::Learner, Role::Teleop] {
         let old = pid(&beats, role);
-        let steps = counter(&beats, Role::Actor, 0);
+        let steps = actor(&beats).steps;
         // SAFETY: kill(2) on a pid the run reported.
         unsafe { libc::kill(old as i32, libc::SIGKILL) };
         wait_beats(
@@ -255,7 +260,7 @@ fn every_killed_process_is_restarted_and_the_run_finishes() {
             &mut beats,
             &mut child,
             &format!("{} to come back and the run to move on", role.name()),
-            |b| pid(b, role) != old && pid(b, role) != 0 && counter(b, Role::Actor, 0) > steps + 20,
+            |b| pid(b, role) != old && pid(b, role) != 0 && actor(b).steps > steps + 20,
         );
     }
     drop(sub);
@@ -307,7 +312,7 @@ fn a_killed_run_is_cleaned_up_by_the_next_one() {
         let sub = bus.subscriber::<Heartbeat>(Channel::Heartbeat).unwrap();
         let mut beats = [None; 5];
         wait_beats(&bus, &sub, &mut beats, &mut child, "all five", |b| {
-            Role::ALL.iter().all(|r| b[*r as usize].is_some()) && counter(b, Role::Actor, 0) > 20
+            Role::ALL.iter().all(|r| b[*r as usize].is_some()) && actor(b).steps > 20
         });
     }
     // The supervisor dies outright; its children follow (parent-death signal).
@@ -329,6 +334,7 @@ fn a_killed_run_is_cleaned_up_by_the_next_one() {
         !shm_schema::nodes_of(&rc.run.prefix).unwrap().is_empty(),
         "dead nodes expected"
     );
+    // The killed run's folder is started over (it is moved aside, not mixed in).
     let out = gains()
         .args([
             "train",
@@ -338,6 +344,7 @@ fn a_killed_run_is_cleaned_up_by_the_next_one() {
             "0",
             "--quiet",
             "--json",
+            "--overwrite",
         ])
         .arg("--config")
         .arg(&cfg)
@@ -371,7 +378,7 @@ fn realtime_watchdog_holds_within_two_periods_of_a_stalled_actor() {
         &mut beats,
         &mut child,
         "the actor to act",
-        |b| Role::ALL.iter().all(|r| b[*r as usize].is_some()) && counter(b, Role::Actor, 0) > 10,
+        |b| Role::ALL.iter().all(|r| b[*r as usize].is_some()) && actor(b).steps > 10,
     );
     let actor = pid(&beats, Role::Actor);
     // Real time places the control path on its own CPU and the learner on the others.
@@ -455,7 +462,7 @@ fn status_shows_every_process_of_a_live_run() {
         let sub = bus.subscriber::<Heartbeat>(Channel::Heartbeat).unwrap();
         let mut beats = [None; 5];
         wait_beats(&bus, &sub, &mut beats, &mut child, "all five", |b| {
-            Role::ALL.iter().all(|r| b[*r as usize].is_some()) && counter(b, Role::Actor, 0) > 20
+            Role::ALL.iter().all(|r| b[*r as usize].is_some()) && actor(b).steps > 20
         });
     }
     let out = gains()
