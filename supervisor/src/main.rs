@@ -1,8 +1,14 @@
 //! `gains`: the one command line of the project.
 
 mod bench_runtime;
+mod chain;
+mod experiment;
 mod inprocess;
 mod launch;
+mod plot;
+mod report;
+mod runfolder;
+mod validate;
 
 use std::path::PathBuf;
 
@@ -37,6 +43,11 @@ enum Cmd {
     /// Benchmarks that print figures (`--json`: one JSON value as the last line).
     #[command(subcommand)]
     Bench(Bench),
+    /// Run an experiment file's grid (tasks x methods x variants x seeds) of in-process
+    /// runs, what is missing only, then `gains report` on it.
+    Experiment(experiment::ExperimentArgs),
+    /// An experiment's results.md, curve CSVs and plots, from its run folders.
+    Report(report::ReportArgs),
 }
 
 #[derive(Args)]
@@ -134,15 +145,7 @@ fn parse_spread(s: &str) -> Result<simhost::Spread, String> {
 }
 
 fn parse_method(s: &str) -> Result<agents::Method, String> {
-    use agents::Method::*;
-    let all = [Gains, HilSerl, Rlif, Awac, Sirius, Ibrl];
-    all.into_iter().find(|m| m.as_str() == s).ok_or_else(|| {
-        let names: Vec<_> = all.iter().map(|m| m.as_str()).collect();
-        format!(
-            "unknown method `{s}` (expected one of: {})",
-            names.join(", ")
-        )
-    })
+    s.parse()
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -269,14 +272,33 @@ struct TrainArgs {
     /// Agent settings in TOML, applied after `--config` (repeatable), e.g. `--agent 'critics = 5'`.
     #[arg(long = "agent", value_name = "TOML")]
     agent_overrides: Vec<String>,
-    /// Run directory (default runs/<task>-<method>-s<seed>).
+    /// Run directory (default runs/<task>-<method>-s<seed>): a new or empty folder, or (with
+    /// --resume / --overwrite) one of gains' run folders.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Continue the run in --out (multi-process runs): buffers, checkpoint and logs are kept,
+    /// the run's config.toml is the base of the configuration and --steps the total.
+    #[arg(long, conflicts_with = "overwrite")]
+    resume: bool,
+    /// Start over in --out: the earlier run is moved into <out>/.trash-<time> (nothing is
+    /// deleted; files gains did not write stay where they are).
+    #[arg(long)]
+    overwrite: bool,
     /// No live progress lines.
     #[arg(long)]
     quiet: bool,
     #[arg(long)]
     json: bool,
+}
+
+impl TrainArgs {
+    fn claim(&self) -> runfolder::Claim {
+        match (self.resume, self.overwrite) {
+            (true, _) => runfolder::Claim::Resume,
+            (_, true) => runfolder::Claim::Overwrite,
+            _ => runfolder::Claim::New,
+        }
+    }
 }
 
 #[derive(Subcommand)]
@@ -435,6 +457,8 @@ fn main() -> Result<()> {
         Cmd::Bench(Bench::Loop(a)) => bench_runtime(a, bench_runtime::bench_loop),
         Cmd::Bench(Bench::Weights(a)) => bench_runtime(a, bench_runtime::bench_weights),
         Cmd::Bench(Bench::Pipeline(a)) => bench_runtime(a, bench_runtime::bench_pipeline),
+        Cmd::Experiment(a) => experiment::run(a),
+        Cmd::Report(a) => report::run(a),
     }
 }
 
@@ -467,9 +491,22 @@ fn with_agent_flags(mut cfg: agents::AgentConfig, flags: &[String]) -> Result<ag
 /// Defaults, then `--config FILE`, then flags.
 fn resolve_config(a: &TrainArgs) -> Result<(shm_schema::config::RunConfig, PathBuf)> {
     use shm_schema::config::{Mode, RunConfig};
-    let mut cfg = match &a.config {
-        Some(p) => RunConfig::load(p)?,
-        None => RunConfig::default(),
+    let mut cfg = match (&a.config, a.resume) {
+        (Some(_), true) => anyhow::bail!(
+            "--resume continues with the run's own config.toml: drop --config (flags such as \
+             --steps still apply)"
+        ),
+        (Some(p), false) => RunConfig::load(p)?,
+        (None, true) => runfolder::resume_base(&a.out.clone().unwrap_or_else(|| {
+            let d = RunConfig::default();
+            let method = a.method.map_or(d.run.method, |m| m.as_str().into());
+            let task = a.task.map_or(d.run.task, |t| t.name().into());
+            PathBuf::from(format!(
+                "runs/{task}-{method}-s{}",
+                a.seed.unwrap_or(d.run.seed)
+            ))
+        }))?,
+        (None, false) => RunConfig::default(),
     };
     let r = &mut cfg.run;
     if let Some(t) = a.task {
@@ -553,6 +590,7 @@ fn resolve_config(a: &TrainArgs) -> Result<(shm_schema::config::RunConfig, PathB
         agent.gripper_epsilon = e;
     }
     cfg.agent = toml::from_str(&agent.to_toml_string()?)?;
+    validate::run(&cfg)?;
     let nanos = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)?
         .as_nanos() as u64;
@@ -564,6 +602,7 @@ fn resolve_config(a: &TrainArgs) -> Result<(shm_schema::config::RunConfig, PathB
             cfg.run.task, cfg.run.method, cfg.run.seed
         ))
     });
+    validate::agent(&agent, task, &out, true)?;
     Ok((cfg, out))
 }
 
@@ -574,13 +613,15 @@ fn train(a: TrainArgs) -> Result<()> {
     // ends, even if the teleop was killed outright in raw mode.
     let keyboard = cfg.teleop.operator == "keyboard";
     let terminal = keyboard.then(TerminalGuard::take).transpose()?;
-    if out.join("checkpoints").exists() || out.join("buffers").exists() {
-        // A fresh run: stale buffers or weights from an earlier run would mix in.
-        let _ = std::fs::remove_dir_all(out.join("buffers"));
-        let _ = std::fs::remove_dir_all(out.join("checkpoints"));
-        let _ = std::fs::remove_file(out.join("metrics.csv"));
-    }
-    std::fs::create_dir_all(&out)?;
+    // Held to the end of the run, evaluation included; nothing of an earlier run is removed.
+    let folder = runfolder::claim(&out, a.claim(), cfg.run.run_id)?;
+    let steps_done = if folder.resumed {
+        let stored = runfolder::resume_base(&out)?;
+        let agent = agents::AgentConfig::from_toml_str(&toml::to_string(&cfg.agent)?)?;
+        runfolder::resume_check(&out, &stored, &cfg, &agent)?
+    } else {
+        0
+    };
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(sig, stop.clone())?;
@@ -613,6 +654,7 @@ fn train(a: TrainArgs) -> Result<()> {
         },
         stop,
         on_tick: None,
+        steps_done,
     });
     // Before anything more is printed (restoring also puts the cursor back where it was).
     drop(terminal);
@@ -698,7 +740,7 @@ fn print_curve(
             e.return_start
         );
     }
-    std::fs::write(run.join("curve.csv"), csv)?;
+    runfolder::write_nofollow(&run.join("curve.csv"), csv)?;
     Ok(curve)
 }
 
@@ -754,6 +796,7 @@ impl Drop for TerminalGuard {
 }
 
 fn eval(a: EvalArgs) -> Result<()> {
+    validate::at_least_one("--trials", a.trials.into())?;
     let weights = if a.latest {
         inprocess::EvalWeights::Latest
     } else {
@@ -846,12 +889,19 @@ fn train_in_process(a: TrainArgs) -> Result<()> {
         .unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}-s{}", task, method.as_str(), seed)));
     if let Some(o) = a
         .operator
-        .filter(|o| !matches!(o, OperatorArg::Rule | OperatorArg::None))
+        .filter(|o| matches!(o, OperatorArg::Keyboard | OperatorArg::Gamepad))
     {
         anyhow::bail!(
-            "--in-process supports --operator rule | none; {} runs in the multi-process \
-             runtime (drop --in-process)",
+            "--in-process runs lockstep, and {} is a person who needs real time: drop \
+             --in-process",
             o.name()
+        );
+    }
+    if a.resume {
+        anyhow::bail!(
+            "--resume continues multi-process runs only: the in-process trainer starts from \
+             step 0 with a new agent and new buffers. Drop --in-process, or use --overwrite \
+             to start over"
         );
     }
     let spread = a.spread.unwrap_or_default();
@@ -862,12 +912,12 @@ fn train_in_process(a: TrainArgs) -> Result<()> {
         steps: a.steps.unwrap_or(20_000),
         reward: reward_mode(a.reward.unwrap_or(RewardArg::Sparse)),
         spread,
-        intervention: (a.operator.unwrap_or(OperatorArg::Rule) == OperatorArg::Rule).then_some(
-            inprocess::InterventionRule {
-                patience: a.patience.unwrap_or(5),
-                hold: a.hold.unwrap_or(10),
-            },
-        ),
+        teleop: shm_schema::config::TeleopSection {
+            operator: a.operator.unwrap_or(OperatorArg::Rule).name(),
+            patience: a.patience.unwrap_or(5),
+            hold: a.hold.unwrap_or(10),
+            ..Default::default()
+        },
         warmup: a.warmup.unwrap_or(500),
         utd: a.utd.unwrap_or(2),
         eval_every: a.eval_every.max(1),
@@ -885,6 +935,9 @@ fn train_in_process(a: TrainArgs) -> Result<()> {
         },
         out: out.clone(),
     };
+    validate::at_least_one("--steps", opt.steps)?;
+    validate::agent(&opt.agent, task, &out, false)?;
+    let _folder = runfolder::claim(&out, a.claim(), opt.agent.seed ^ shm_schema::now_ns())?;
     let report = inprocess::train(&opt, |p| {
         println!(
             "steps {:>6}  updates {:>6}  train return {:>7.2} succ {:>3.0} %  eval success {:>5.1} %  violations {:>5.1} %  len {:>5.1}  {:>6.0} s  (critic {:.3} actor {:.3} alpha {:.4} log_pi {:.2} Q {:.2} close {:.2} interv {:.2})",
@@ -955,6 +1008,7 @@ fn bench_learner(a: BenchLearnerArgs) -> Result<()> {
 }
 
 fn expert(a: ExpertArgs) -> Result<()> {
+    validate::at_least_one("--episodes", a.episodes.into())?;
     let mut cfg = EnvConfig::new(a.task, a.seed);
     cfg.disturb = a.disturb;
     cfg.spread = a.spread;
