@@ -277,6 +277,18 @@ impl Actor {
         Ok(())
     }
 
+    /// Closes the last transition of the episode that `first` (an episode's first frame)
+    /// reports as ended, as [`Actor::on_frame`] does when that frame arrives; the in-process
+    /// trainer calls it before it rebuilds the chain at a resume point.
+    pub fn end_episode(&mut self, first: &Frame, out: &mut VecDeque<TransitionMsg>) {
+        debug_assert!(first.has(frame::FIRST));
+        if let Some(mut p) = self.pending.take() {
+            let reason = Reason::from_u32(first.prev_reason);
+            self.close(&mut p, EpisodeEnd::from_u32(first.prev_end), reason);
+            self.emit(p, out);
+        }
+    }
+
     /// Handles one new frame with the operator's state for it; returns the action message
     /// and appends finished transitions to `out`. A repeated frame gets the same answer.
     pub fn on_frame(
@@ -295,10 +307,7 @@ impl Actor {
             if reason == Reason::OperatorSuccess {
                 self.successes += 1;
             }
-            if let Some(mut p) = self.pending.take() {
-                self.close(&mut p, EpisodeEnd::from_u32(f.prev_end), reason);
-                self.emit(p, out);
-            }
+            self.end_episode(f, out);
             self.episodes += 1;
             self.last_discrete = 0.0;
             self.swap_staged()?;

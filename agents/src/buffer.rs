@@ -161,6 +161,25 @@ impl MmapRing {
         self.header().pushed
     }
 
+    /// Forgets the records pushed after the first `pushed` (a resumed in-process run going
+    /// back to its checkpoint). Refused when later pushes overwrote records of that state.
+    pub fn rewind(&mut self, pushed: u64) -> Result<(), Error> {
+        let now = self.pushed();
+        if pushed > now || now > pushed.max(self.capacity as u64) {
+            return Err(Error::Buffer {
+                path: self.path.clone(),
+                msg: format!(
+                    "cannot go back from {now} records to {pushed}: the ring of {} has \
+                     overwritten records of that state",
+                    self.capacity
+                ),
+            });
+        }
+        let h: &mut Header = bytemuck::from_bytes_mut(&mut self.map[..HEADER_BYTES]);
+        h.pushed = pushed;
+        Ok(())
+    }
+
     pub fn len(&self) -> usize {
         (self.pushed() as usize).min(self.capacity)
     }
@@ -331,6 +350,17 @@ impl ReplayBuffers {
             fraction: cfg.intervention_fraction,
             pre_window: cfg.sirius.pre_intervention_steps,
         })
+    }
+
+    /// Both rings back to `(online, intervention)` records ([`MmapRing::rewind`]).
+    pub fn rewind(&mut self, (online, intervention): (u64, u64)) -> Result<(), Error> {
+        self.online.rewind(online)?;
+        self.intervention.rewind(intervention)
+    }
+
+    /// Records ever pushed into each ring, `(online, intervention)`.
+    pub fn pushed(&self) -> (u64, u64) {
+        (self.online.pushed(), self.intervention.pushed())
     }
 
     /// Stores `t` in the online buffer, and also in the intervention buffer when it is an

@@ -95,6 +95,22 @@ impl Learner {
         Ok(Some(self.agent.update(&self.batch)?))
     }
 
+    /// The batch sampler's random state (seed, stream, word position), so a resumed
+    /// in-process run continues the same stream.
+    pub fn sampler_state(&self) -> ([u8; 32], u64, u128) {
+        (
+            self.rng.get_seed(),
+            self.rng.get_stream(),
+            self.rng.get_word_pos(),
+        )
+    }
+
+    pub fn set_sampler_state(&mut self, (seed, stream, word_pos): ([u8; 32], u64, u128)) {
+        self.rng = ChaCha8Rng::from_seed(seed);
+        self.rng.set_stream(stream);
+        self.rng.set_word_pos(word_pos);
+    }
+
     /// Writes `checkpoints/latest.safetensors` (atomically).
     pub fn checkpoint(&self) -> Result<(), Error> {
         self.agent.save(&self.checkpoint)

@@ -191,6 +191,11 @@ impl Env {
         &self.applied[..self.spec.action.dim()]
     }
 
+    /// Makes the next [`Env::reset`] start episode `episode` (a resumed run).
+    pub fn set_next_episode(&mut self, episode: u64) {
+        self.episode = episode;
+    }
+
     /// Starts the next episode; its randomisation depends only on (seed, episode index).
     pub fn reset(&mut self) -> &[f32] {
         let s = episode_seed(self.cfg.seed, self.episode);

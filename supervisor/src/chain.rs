@@ -44,16 +44,72 @@ pub struct Chain {
     now: u64,
 }
 
+/// Where a chain starts: an episode's first frame, and what came before it. A chain built at
+/// an episode start is a function of this alone, which makes the in-process trainer's
+/// resume points exact (`inprocess::train`).
+#[derive(Clone, Copy, Debug, Default, serde::Serialize, serde::Deserialize)]
+pub struct Start {
+    /// The episode the plant starts (its index in the env's seed sequence).
+    pub episode: u64,
+    /// How the previous episode ended (`EpisodeEnd`, `Reason` as numbers), as its first
+    /// frame reports.
+    pub prev_end: u32,
+    pub prev_reason: u32,
+    /// The plant's counters so far.
+    pub steps: u64,
+    pub episodes: u64,
+    pub holds: u64,
+    pub successes: u64,
+    /// The watchdog's event clock so far.
+    pub now: u64,
+    /// Mixed into the simulated operator's seed, so each start draws a stream of its own.
+    pub salt: u64,
+}
+
 impl Chain {
     /// The cores `cfg` describes (lockstep only), writing `events.csv` and `operator.csv`
     /// into `run_dir` as the watchdog and teleop processes do.
     pub fn new(cfg: &RunConfig, run_dir: &Path) -> Result<Self> {
+        Self::starting(cfg, run_dir, None)
+    }
+
+    /// [`Chain::new`] at `start` instead of the run's first episode: fresh cores, the plant at
+    /// the start of episode `start.episode`.
+    pub fn at(cfg: &RunConfig, run_dir: &Path, start: &Start) -> Result<Self> {
+        Self::starting(cfg, run_dir, Some(start))
+    }
+
+    /// Where the chain stands, if the plant holds an episode's first frame.
+    pub fn start(&self, salt: u64) -> Option<Start> {
+        let f = &self.plant.frame;
+        f.has(shm_schema::frame::FIRST).then(|| Start {
+            episode: f.id.episode,
+            prev_end: f.prev_end,
+            prev_reason: f.prev_reason,
+            steps: self.plant.steps,
+            episodes: self.plant.episodes,
+            holds: self.plant.holds,
+            successes: self.plant.successes,
+            now: self.now,
+            salt,
+        })
+    }
+
+    fn starting(cfg: &RunConfig, run_dir: &Path, start: Option<&Start>) -> Result<Self> {
         if cfg.run.mode != Mode::Lockstep {
             bail!("the in-process chain runs lockstep only (real time needs the processes)");
         }
         let ctx = |role| RoleCtx::new(role, run_dir, cfg.clone(), Arc::new(AtomicBool::new(false)));
-        let plant = simhost::process::plant_for(&cfg.run)?;
-        let teleop = teleop::teleop_for(&ctx(Role::Teleop))?;
+        let mut plant = simhost::process::plant_for(&cfg.run)?;
+        // The operator's seed is the run's (teleop reads `[run] seed`), salted per start.
+        let mut tcfg = cfg.clone();
+        tcfg.run.seed ^= start.map_or(0, |s| s.salt.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let teleop = teleop::teleop_for(&RoleCtx::new(
+            Role::Teleop,
+            run_dir,
+            tcfg,
+            Arc::new(AtomicBool::new(false)),
+        ))?;
         if teleop.interactive() {
             bail!(
                 "operator {:?} is a person: it needs real time and the processes (drop \
@@ -65,18 +121,28 @@ impl Chain {
         let task: simhost::TaskId = cfg.run.task.parse().map_err(anyhow::Error::msg)?;
         let judge = Judge::new(task.spec(), &cfg.watchdog, cfg.run.mode);
         let events = EventLog::open(&run_dir.join("events.csv"))?;
-        let mut chain = Self {
+        match start {
+            None => {
+                plant.reset(shm_schema::EpisodeEnd::None, shm_schema::Reason::None);
+            }
+            Some(s) => {
+                plant.env.set_next_episode(s.episode);
+                plant.reset(
+                    shm_schema::EpisodeEnd::from_u32(s.prev_end),
+                    shm_schema::Reason::from_u32(s.prev_reason),
+                );
+                (plant.steps, plant.episodes) = (s.steps, s.episodes);
+                (plant.holds, plant.successes) = (s.holds, s.successes);
+            }
+        }
+        Ok(Self {
             plant,
             teleop,
             actor,
             judge,
             events,
-            now: 0,
-        };
-        chain
-            .plant
-            .reset(shm_schema::EpisodeEnd::None, shm_schema::Reason::None);
-        Ok(chain)
+            now: start.map_or(0, |s| s.now),
+        })
     }
 
     /// Answers the plant's current frame: teleop decides, the actor acts (appending the

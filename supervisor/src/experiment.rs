@@ -1,9 +1,10 @@
 //! `gains experiment FILE`: an experiment file's grid (tasks x methods x variants x seeds),
 //! each cell a child `gains train --in-process` in its own run folder under the experiment's
 //! out folder, up to `--jobs` at once. Finished cells are skipped, so a stopped experiment
-//! continues where it stopped; a cell stopped part-way starts over (`gains train
-//! --overwrite`: the earlier files move into `<run>/.trash-<time>`). At the end `gains
-//! report` runs on what is there.
+//! continues where it stopped; a cell stopped part-way continues from its last resume
+//! point (`gains train --in-process --resume`: the first episode start after each
+//! evaluation; exactly as if it had not stopped). At the end `gains report` runs on what is
+//! there.
 //!
 //! The out folder (`runs/experiments/<name>/`, `--quick`: `runs/experiments/<name>-quick/`):
 //!
@@ -626,7 +627,7 @@ impl Spec {
             .join(format!("{}.json", self.cell_id(c)))
     }
 
-    /// The flags of `gains train` for a cell (without --overwrite).
+    /// The flags of `gains train` for a cell (without --resume).
     pub fn train_args(&self, c: &Cell) -> Result<Vec<String>> {
         let mut a: Vec<String> = [
             "train",
@@ -798,7 +799,7 @@ pub fn final_checkpoint(dir: &Path) -> PathBuf {
 pub enum CellState {
     /// No run folder yet.
     Missing,
-    /// Stopped part-way (`reached` env steps evaluated): starts over.
+    /// Stopped part-way (`reached` env steps evaluated): continues from its resume point.
     Partial {
         reached: u64,
     },
@@ -984,7 +985,7 @@ fn run_cell(
     let exe = std::env::current_exe().context("locating the gains binary")?;
     let mut args = spec.train_args(c)?;
     if restart {
-        args.push("--overwrite".into());
+        args.push("--resume".into());
     }
     writeln!(log, "# {} {}", exe.display(), args.join(" "))?;
     let mut cmd = Command::new(&exe);
@@ -1115,7 +1116,7 @@ pub fn run(a: ExperimentArgs) -> Result<()> {
                 spec.cell_dir(c).display()
             ),
             CellState::Partial { reached } => println!(
-                "restart {}: stopped at {reached} of {} steps (its files move into {}/.trash-<time>)",
+                "resume {}: stopped at {reached} of {} steps (continues from its last resume point in {})",
                 spec.cell_id(c),
                 c.steps,
                 spec.cell_dir(c).display()

@@ -15,12 +15,12 @@ use std::time::Instant;
 
 use agents::{Agent, AgentConfig, Learner, Method, Mode, Policy};
 use anyhow::{Context, Result, bail};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use shm_schema::Verdict;
 use shm_schema::config::{RunConfig, TeleopSection, WeightSwap};
 use simhost::{Env, EnvConfig, RewardMode, Spread, TaskId};
 
-use crate::chain::Chain;
+use crate::chain::{Chain, Start};
 
 #[derive(Clone, Debug)]
 pub struct TrainOptions {
@@ -46,9 +46,12 @@ pub struct TrainOptions {
     pub obs_norm: bool,
     pub out: PathBuf,
     pub agent: AgentConfig,
+    /// Continue the run in `out` from its last resume point (`resume.json`), exactly where
+    /// an uninterrupted run with the same options would be.
+    pub resume: bool,
 }
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct EvalPoint {
     pub env_steps: u64,
     /// Mean return of the training episodes finished since the previous evaluation.
@@ -81,7 +84,7 @@ pub struct EvalPoint {
 use agents::obsnorm::ObsStats;
 
 /// Sums over one evaluation window.
-#[derive(Default)]
+#[derive(Default, Serialize, Deserialize)]
 struct Window {
     episodes: u32,
     returns: f64,
@@ -559,6 +562,129 @@ fn run_config(opt: &TrainOptions) -> RunConfig {
     rc
 }
 
+/// `<out>/resume.json`: where a stopped in-process run continues.
+const RESUME: &str = "resume.json";
+const RESUME_SCHEMA: &str = "gains-inprocess-resume-1";
+/// Two checkpoint slots: a point's checkpoint never overwrites the one `resume.json` still
+/// names, so a run killed while writing keeps its previous point whole.
+const SLOTS: [&str; 2] = ["resume-a.safetensors", "resume-b.safetensors"];
+/// The files the trainer and its chain append to, cut back to a point's lengths on resume.
+const APPENDED: [&str; 4] = ["eval.csv", "metrics.csv", "events.csv", "operator.csv"];
+
+/// A resume point: the first episode start after each evaluation. There the trainer closes
+/// the episode, checkpoints the agent, and rebuilds its chain from [`Start`] alone (an
+/// uninterrupted run as well), so what follows depends only on what this file and the
+/// checkpoint hold: a resumed run continues exactly as the uninterrupted one.
+#[derive(Serialize, Deserialize)]
+struct ResumePoint {
+    schema: String,
+    /// The options the run was started with (`out` and `resume` aside): a resume must give
+    /// the same ones.
+    options: String,
+    /// The agent's checkpoint (a file under `checkpoints/`) and its update count.
+    checkpoint: String,
+    updates: u64,
+    start: Start,
+    points: u64,
+    interv_steps: u64,
+    violations: u64,
+    alpha: f32,
+    window: Window,
+    curve: Vec<EvalPoint>,
+    wall_s: f64,
+    buffers: (u64, u64),
+    /// The learner's batch sampler: seed (hex), stream, word position.
+    sampler: (String, u64, String),
+    /// Lengths of [`APPENDED`] at the point.
+    files: Vec<u64>,
+}
+
+fn options_fingerprint(opt: &TrainOptions) -> String {
+    let mut o = opt.clone();
+    o.out = PathBuf::new();
+    o.resume = false;
+    format!("{o:?}")
+}
+
+fn hex(b: &[u8]) -> String {
+    b.iter().map(|x| format!("{x:02x}")).collect()
+}
+
+fn unhex32(s: &str) -> Option<[u8; 32]> {
+    let mut out = [0u8; 32];
+    if s.len() != 64 {
+        return None;
+    }
+    for (i, o) in out.iter_mut().enumerate() {
+        *o = u8::from_str_radix(s.get(2 * i..2 * i + 2)?, 16).ok()?;
+    }
+    Some(out)
+}
+
+fn read_resume_point(opt: &TrainOptions) -> Result<Option<ResumePoint>> {
+    let path = opt.out.join(RESUME);
+    if !path.exists() {
+        return Ok(None);
+    }
+    let p: ResumePoint = serde_json::from_str(
+        &std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?,
+    )
+    .with_context(|| format!("{} is damaged", path.display()))?;
+    if p.schema != RESUME_SCHEMA {
+        bail!(
+            "{} is of schema {:?}, this gains writes {RESUME_SCHEMA:?}",
+            path.display(),
+            p.schema
+        );
+    }
+    if p.options != options_fingerprint(opt) {
+        bail!(
+            "--resume needs the options the run in {} was started with (see its config.toml); \
+             these differ:\n  run:   {}\n  given: {}",
+            opt.out.display(),
+            p.options,
+            options_fingerprint(opt)
+        );
+    }
+    Ok(Some(p))
+}
+
+/// Cuts each appended file back to `lens` (0: removed), so a resumed run writes on from
+/// its point.
+fn cut_files(out: &Path, lens: &[u64]) -> Result<()> {
+    for (name, &len) in APPENDED.iter().zip(lens) {
+        let path = out.join(name);
+        if len == 0 {
+            match std::fs::remove_file(&path) {
+                Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                    return Err(e).with_context(|| format!("removing {}", path.display()));
+                }
+                _ => {}
+            }
+            continue;
+        }
+        let f = crate::runfolder::open_nofollow(&path, true)
+            .with_context(|| format!("opening {}", path.display()))?;
+        let have = f.metadata()?.len();
+        if have < len {
+            bail!(
+                "{} is {have} bytes, shorter than at its resume point ({len}): it was changed \
+                 outside the run",
+                path.display()
+            );
+        }
+        f.set_len(len)?;
+    }
+    Ok(())
+}
+
+fn file_lens(out: &Path) -> Vec<u64> {
+    APPENDED
+        .iter()
+        .map(|n| std::fs::metadata(out.join(n)).map_or(0, |m| m.len()))
+        .collect()
+}
+
 pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result<TrainReport> {
     if opt.steps == 0 {
         bail!("--steps must be positive");
@@ -573,26 +699,80 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
         "[agent] act_dim = {driven}, but {} has {n_cont} continuous action components",
         opt.task.name()
     );
-    // A fresh run: stale buffers from an earlier run in the same folder would mix in.
-    let _ = std::fs::remove_dir_all(opt.out.join("buffers"));
+    let point = if opt.resume {
+        read_resume_point(opt)?
+    } else {
+        None
+    };
+    if opt.resume && point.is_none() {
+        eprintln!(
+            "gains: {} has no resume point yet (none before the first evaluation after \
+             warm-up): starting the run over",
+            opt.out.display()
+        );
+    }
+    let ck_dir = opt.out.join("checkpoints");
     let rc = run_config(opt);
     // The learner's core (buffers, updates, IBRL's pre-training) and the chain of the
     // other roles' cores, as the processes run them.
-    let mut learner = Learner::open(&opt.out, &opt.agent)?;
+    let mut learner = match &point {
+        None => {
+            // A fresh run (or one stopped before its first point): nothing earlier mixes in.
+            cut_files(&opt.out, &[0; APPENDED.len()])?;
+            let _ = std::fs::remove_dir_all(opt.out.join("buffers"));
+            Learner::open(&opt.out, &opt.agent)?
+        }
+        Some(p) => {
+            cut_files(&opt.out, &p.files)?;
+            let ck = ck_dir.join(&p.checkpoint);
+            // The agent as the checkpoint records it (with the normalisation fitted then).
+            let cfg = crate::runfolder::checkpoint_info(&ck)?
+                .config
+                .with_context(|| format!("{} records no configuration", ck.display()))?;
+            let mut l = Learner::open(&opt.out, &cfg)?;
+            l.agent
+                .load(&ck)
+                .with_context(|| format!("loading {}", ck.display()))?;
+            if l.agent.counters().updates != p.updates {
+                bail!(
+                    "{} holds {} updates, {RESUME} expects {}",
+                    ck.display(),
+                    l.agent.counters().updates,
+                    p.updates
+                );
+            }
+            l.buffers.rewind(p.buffers)?;
+            let seed = unhex32(&p.sampler.0).context("resume.json: bad sampler seed")?;
+            let pos: u128 = p
+                .sampler
+                .2
+                .parse()
+                .context("resume.json: bad sampler position")?;
+            l.set_sampler_state((seed, p.sampler.1, pos));
+            l
+        }
+    };
     // Updates start at `warmup` steps, however few that is (the processes' learner waits
     // for a batch as well).
     learner.min_transitions = 1;
-    let mut chain = Chain::new(&rc, &opt.out)?;
-    write_config(opt, &opt.agent)?;
-    let mut eval_csv = std::fs::File::create(opt.out.join("eval.csv"))?;
-    writeln!(
-        eval_csv,
-        "env_steps,updates,train_return,success_rate,violation_rate,mean_episode_len,wall_s"
-    )?;
-    let mut metrics = std::fs::File::create(opt.out.join("metrics.csv"))?;
-    writeln!(metrics, "{METRICS_HEADER}")?;
+    let mut chain = match &point {
+        None => Chain::new(&rc, &opt.out)?,
+        Some(p) => Chain::at(&rc, &opt.out, &p.start)?,
+    };
+    let append = |name: &str| -> Result<std::fs::File> {
+        Ok(crate::runfolder::open_nofollow(&opt.out.join(name), true)?)
+    };
+    let (mut eval_csv, mut metrics) = (append("eval.csv")?, append("metrics.csv")?);
+    if point.is_none() {
+        write_config(opt, &opt.agent)?;
+        writeln!(
+            eval_csv,
+            "env_steps,updates,train_return,success_rate,violation_rate,mean_episode_len,wall_s"
+        )?;
+        writeln!(metrics, "{METRICS_HEADER}")?;
+    }
 
-    let start = Instant::now();
+    let mut start = Instant::now();
     let (mut updates, mut interv_steps, mut violations) = (0u64, 0u64, 0u64);
     let mut curve = Vec::new();
     let mut out = std::collections::VecDeque::new();
@@ -601,6 +781,21 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
     let mut ep_return = 0.0f64;
     let mut win = Window::default();
     let mut obs_stats = ObsStats::default();
+    let mut points = 0u64;
+    let mut due_point = false;
+    if let Some(p) = point {
+        updates = p.updates;
+        (interv_steps, violations) = (p.interv_steps, p.violations);
+        last.alpha = p.alpha;
+        win = p.window;
+        curve = p.curve;
+        points = p.points;
+        start -= std::time::Duration::from_secs_f64(p.wall_s);
+        chain
+            .actor
+            .offer_weights(&learner::weights_blob(&learner)?, WeightSwap::Step)?;
+        synced = updates;
+    }
     let discrete = spec.action.discrete.is_some();
     while chain.plant.steps < opt.steps {
         // The actor takes the learner's weights every `sync_every` updates.
@@ -641,6 +836,49 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
             win.successes += u32::from(success);
             win.violations += u32::from(violated);
             ep_return = 0.0;
+            if due_point {
+                due_point = false;
+                points += 1;
+                let Some(at) = chain.start(points) else {
+                    bail!("the plant did not start an episode after the watchdog ended one");
+                };
+                // The episode's last transition, then the chain again from `at` alone.
+                chain.actor.end_episode(&chain.plant.frame, &mut out);
+                for t in out.drain(..) {
+                    learner::store(&mut learner, &t)?;
+                }
+                chain.flush()?;
+                let slot = SLOTS[(points % 2) as usize];
+                std::fs::create_dir_all(&ck_dir)?;
+                learner.agent.save(&ck_dir.join(slot))?;
+                chain = Chain::at(&rc, &opt.out, &at)?;
+                chain
+                    .actor
+                    .offer_weights(&learner::weights_blob(&learner)?, WeightSwap::Step)?;
+                synced = updates;
+                let (seed, stream, pos) = learner.sampler_state();
+                let p = ResumePoint {
+                    schema: RESUME_SCHEMA.into(),
+                    options: options_fingerprint(opt),
+                    checkpoint: slot.into(),
+                    updates,
+                    start: at,
+                    points,
+                    interv_steps,
+                    violations,
+                    alpha: last.alpha,
+                    window: std::mem::take(&mut win),
+                    curve: curve.clone(),
+                    wall_s: start.elapsed().as_secs_f64(),
+                    buffers: learner.buffers.pushed(),
+                    sampler: (hex(&seed), stream, pos.to_string()),
+                    files: file_lens(&opt.out),
+                };
+                let tmp = opt.out.join(format!("{RESUME}.tmp"));
+                crate::runfolder::write_nofollow(&tmp, serde_json::to_string(&p)?)?;
+                std::fs::rename(&tmp, opt.out.join(RESUME))?;
+                win = p.window;
+            }
         }
         if !c.stepped {
             continue;
@@ -741,6 +979,9 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
             win = Window::default();
             progress(&p);
             curve.push(p);
+            // The next episode start is a resume point (after warm-up: the normalisation
+            // is fitted by then).
+            due_point = steps >= opt.warmup && steps < opt.steps;
         }
     }
     chain.flush()?;

@@ -897,13 +897,6 @@ fn train_in_process(a: TrainArgs) -> Result<()> {
             o.name()
         );
     }
-    if a.resume {
-        anyhow::bail!(
-            "--resume continues multi-process runs only: the in-process trainer starts from \
-             step 0 with a new agent and new buffers. Drop --in-process, or use --overwrite \
-             to start over"
-        );
-    }
     let spread = a.spread.unwrap_or_default();
     let opt = inprocess::TrainOptions {
         task,
@@ -935,6 +928,7 @@ fn train_in_process(a: TrainArgs) -> Result<()> {
         },
         out: out.clone(),
     };
+        resume: a.resume,
     validate::at_least_one("--steps", opt.steps)?;
     validate::agent(&opt.agent, task, &out, false)?;
     let _folder = runfolder::claim(&out, a.claim(), opt.agent.seed ^ shm_schema::now_ns())?;

@@ -50,6 +50,8 @@ pub const KNOWN: &[&str] = &[
     "summary.json",
     "curve.csv",
     "eval.csv",
+    "resume.json",
+    "resume.json.tmp",
     "latency_loop.bin",
     "latency_actor.bin",
     "latency_weights.bin",

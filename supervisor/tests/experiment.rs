@@ -275,10 +275,7 @@ fn a_killed_experiment_continues_where_it_stopped() {
         stdout.contains(&format!("skipped {}: finished", CELLS[0])),
         "{stdout}"
     );
-    assert!(
-        stdout.contains(&format!("restart {}", CELLS[1])),
-        "{stdout}"
-    );
+    assert!(stdout.contains(&format!("resume {}", CELLS[1])), "{stdout}");
     assert!(
         stdout.contains("1 finished (skipped), 3 to run"),
         "{stdout}"
@@ -288,11 +285,12 @@ fn a_killed_experiment_continues_where_it_stopped() {
     }
     assert!(!stdout.contains(&format!("done {}", CELLS[0])), "{stdout}");
     assert_eq!(first_files, snapshot(&out.join("runs").join(CELLS[0])));
-    // The stopped run's files were moved aside, not deleted.
+    // The stopped run continued in place (from its resume point, or from the start when it
+    // was killed before its first): nothing moved aside.
     let trash = std::fs::read_dir(&second)
         .unwrap()
         .filter_map(|e| e.ok())
         .any(|e| e.file_name().to_string_lossy().starts_with(".trash-"));
-    assert!(trash, "no .trash-<time> in {}", second.display());
+    assert!(!trash, "a .trash-<time> in {}", second.display());
     non_empty(&out.join("results.md"));
 }
