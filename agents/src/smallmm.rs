@@ -51,42 +51,164 @@ pub(crate) fn mm(
     }
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-        // SAFETY: the CPU has AVX2 and FMA; the slices are bounds-checked in the kernel.
-        unsafe { mm_avx2(c, acc, a, lda, b, ldb, m, k, n) };
+        // SAFETY: the CPU has AVX2 and FMA; the assert bounds every access of the kernel.
+        unsafe {
+            avx2::mm(
+                c.as_mut_ptr(),
+                acc,
+                a.as_ptr(),
+                lda,
+                b.as_ptr(),
+                ldb,
+                m,
+                k,
+                n,
+            )
+        };
         return true;
     }
     let _ = (acc, k);
     false
 }
 
-/// [`mm`] on CPUs without AVX-512 (e.g. AMD Zen 2/3): plain loops the compiler vectorises
-/// with AVX2 + FMA. Row `kk` of B is read once for all `m` rows of C (at most 16 x 256
-/// floats, in L1). Unlike `gemm`, which allocates its packing buffer on every call, it
+/// [`mm`] on CPUs without AVX-512 (e.g. AMD Zen 2/3), with AVX2 + FMA: tiles of C (4 rows x
+/// 16 columns, or 1 row x 64 for a single row) stay in registers over the whole k loop, B is
+/// read in place. Unlike `gemm`, which allocates its packing buffer on every call, it
 /// allocates nothing: the actor's decision stays allocation-free (actor/tests/alloc_free.rs).
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn mm_avx2(
-    c: &mut [f32],
-    acc: bool,
-    a: &[f32],
-    lda: usize,
-    b: &[f32],
-    ldb: usize,
-    m: usize,
-    k: usize,
-    n: usize,
-) {
-    let c = &mut c[..m * n];
-    if !acc {
-        c.fill(0.0);
+mod avx2 {
+    use std::arch::x86_64::*;
+
+    /// Lane masks of `V` vectors of 8 covering `width` columns (the last ones partly or not
+    /// at all inside the matrix).
+    #[target_feature(enable = "avx2")]
+    fn masks<const V: usize>(width: usize) -> [__m256i; V] {
+        let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        let mut m = [_mm256_setzero_si256(); V];
+        for (v, x) in m.iter_mut().enumerate() {
+            let left = width.saturating_sub(8 * v).min(8) as i32;
+            *x = _mm256_cmpgt_epi32(_mm256_set1_epi32(left), lanes);
+        }
+        m
     }
-    for kk in 0..k {
-        let brow = &b[kk * ldb..kk * ldb + n];
-        for (r, crow) in c.chunks_exact_mut(n).enumerate() {
-            let x = a[r * lda + kk];
-            for (o, &w) in crow.iter_mut().zip(brow) {
-                *o = x.mul_add(w, *o);
+
+    /// `c[m][n] (+)= a[m][k] @ b[k][n]` (row strides `lda`, `ldb`, `n`).
+    ///
+    /// # Safety
+    /// The CPU has AVX2 and FMA, and the slices behind the pointers hold the matrices
+    /// (`super::mm` asserts it).
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn mm(
+        c: *mut f32,
+        acc: bool,
+        a: *const f32,
+        lda: usize,
+        b: *const f32,
+        ldb: usize,
+        m: usize,
+        k: usize,
+        n: usize,
+    ) {
+        let t = Tiles {
+            c,
+            acc,
+            a,
+            lda,
+            b,
+            ldb,
+            k,
+            n,
+        };
+        if m == 1 {
+            for j in (0..n).step_by(64) {
+                unsafe { t.tile::<1, 8>(0, j) };
+            }
+            return;
+        }
+        // A 16-column strip of B (k x 64 bytes) stays in L1 across the row blocks.
+        for j in (0..n).step_by(16) {
+            let mut i = 0;
+            while i + 4 <= m {
+                unsafe { t.tile::<4, 2>(i, j) };
+                i += 4;
+            }
+            match m - i {
+                3 => unsafe { t.tile::<3, 2>(i, j) },
+                2 => unsafe { t.tile::<2, 2>(i, j) },
+                1 => unsafe { t.tile::<1, 2>(i, j) },
+                _ => {}
+            }
+        }
+    }
+
+    struct Tiles {
+        c: *mut f32,
+        acc: bool,
+        a: *const f32,
+        lda: usize,
+        b: *const f32,
+        ldb: usize,
+        k: usize,
+        n: usize,
+    }
+
+    impl Tiles {
+        /// The tile of `R` rows from `i` and `8 V` columns from `j`: plain loads inside the
+        /// matrix, masked ones at its right edge (slower on AMD).
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn tile<const R: usize, const V: usize>(&self, i: usize, j: usize) {
+            if self.n - j >= 8 * V {
+                unsafe { self.run::<R, V, false>(i, j) }
+            } else {
+                unsafe { self.run::<R, V, true>(i, j) }
+            }
+        }
+
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn run<const R: usize, const V: usize, const MASKED: bool>(
+            &self,
+            i: usize,
+            j: usize,
+        ) {
+            let mask = masks::<V>(self.n - j);
+            let load = |p: *const f32, m: __m256i| unsafe {
+                if MASKED {
+                    _mm256_maskload_ps(p, m)
+                } else {
+                    _mm256_loadu_ps(p)
+                }
+            };
+            let mut t = [[_mm256_setzero_ps(); V]; R];
+            if self.acc {
+                for (r, row) in t.iter_mut().enumerate() {
+                    for (v, x) in row.iter_mut().enumerate() {
+                        *x = load(unsafe { self.c.add((i + r) * self.n + j + 8 * v) }, mask[v]);
+                    }
+                }
+            }
+            for p in 0..self.k {
+                let bp = unsafe { self.b.add(p * self.ldb + j) };
+                let mut bv = [_mm256_setzero_ps(); V];
+                for (v, x) in bv.iter_mut().enumerate() {
+                    *x = load(unsafe { bp.add(8 * v) }, mask[v]);
+                }
+                for (r, row) in t.iter_mut().enumerate() {
+                    let av = unsafe { _mm256_broadcast_ss(&*self.a.add((i + r) * self.lda + p)) };
+                    for (x, b) in row.iter_mut().zip(&bv) {
+                        *x = _mm256_fmadd_ps(av, *b, *x);
+                    }
+                }
+            }
+            for (r, row) in t.iter().enumerate() {
+                for (v, x) in row.iter().enumerate() {
+                    let p = unsafe { self.c.add((i + r) * self.n + j + 8 * v) };
+                    if MASKED {
+                        unsafe { _mm256_maskstore_ps(p, mask[v], *x) };
+                    } else {
+                        unsafe { _mm256_storeu_ps(p, *x) };
+                    }
+                }
             }
         }
     }
