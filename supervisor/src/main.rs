@@ -927,8 +927,8 @@ fn train_in_process(a: TrainArgs) -> Result<()> {
             with_agent_flags(cfg, &a.agent_overrides)?
         },
         out: out.clone(),
-    };
         resume: a.resume,
+    };
     validate::at_least_one("--steps", opt.steps)?;
     validate::agent(&opt.agent, task, &out, false)?;
     let _folder = runfolder::claim(&out, a.claim(), opt.agent.seed ^ shm_schema::now_ns())?;
