@@ -454,6 +454,8 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
     let mut answered: Option<shm_schema::StepId> = None;
     let mut iv: Option<Intervention> = None;
     let mut learner_updates = 0u64;
+    // What the actor waits on the learner for (`ActorCounters::waiting_on_learner`).
+    let mut waiting = 0u64;
     // Weight versions: the learner's publish -> the swap here (`record_latency`).
     let mut latency = LatencyLog::new(&ctx.cfg, 1 << 16);
     // The round trip's part in here, per decided frame (see `STAGES`).
@@ -531,6 +533,11 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
                 && lag > 0
                 && actor.transitions_made() > warmup
                 && utd * (actor.transitions_made() - warmup) > learner_updates + lag;
+            waiting = if behind {
+                shm_schema::ActorCounters::WAITING_FOR_UPDATES
+            } else {
+                0
+            };
             if !repeat && !behind {
                 actor.precompute(&f)?;
             }
@@ -565,7 +572,12 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
                 acted = true;
             }
         }
-        fill_counters(hb.counters(), &actor, sent, waits);
+        if !outbox.is_empty() {
+            waiting = shm_schema::ActorCounters::WAITING_FOR_LEARNER;
+        } else if waiting == shm_schema::ActorCounters::WAITING_FOR_LEARNER {
+            waiting = 0;
+        }
+        fill_counters(hb.counters(), &actor, sent, waits, waiting);
         hb.tick()?;
         if !acted && frame.is_some() && !lockstep {
             // Waiting for the operator's message (teleop wakes us when it sends).
@@ -579,7 +591,7 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
         }
     }
     // The supervisor's summary reads the final counters.
-    fill_counters(hb.counters(), &actor, sent, waits);
+    fill_counters(hb.counters(), &actor, sent, waits, 0);
     hb.send_now(shm_schema::now_ns())?;
     for (log, name) in [
         (&latency, "latency_weights.bin"),
@@ -600,7 +612,13 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
 /// nanoseconds.
 pub const STAGES: usize = 4;
 
-fn fill_counters(c: &mut shm_schema::ActorCounters, actor: &Actor, sent: u64, waits: u64) {
+fn fill_counters(
+    c: &mut shm_schema::ActorCounters,
+    actor: &Actor,
+    sent: u64,
+    waits: u64,
+    waiting_on_learner: u64,
+) {
     *c = shm_schema::ActorCounters {
         steps: actor.steps,
         transitions_sent: sent,
@@ -610,6 +628,7 @@ fn fill_counters(c: &mut shm_schema::ActorCounters, actor: &Actor, sent: u64, wa
         intervention_steps: actor.intervention_steps,
         episodes: actor.episodes,
         successes: actor.successes,
+        waiting_on_learner,
     };
 }
 

@@ -136,6 +136,13 @@ impl TeleopSection {
     pub fn has_operator(&self) -> bool {
         self.operator != "none"
     }
+
+    /// Whether this operator can reset a latched e-stop: only a person at a keyboard or
+    /// gamepad. The rule, the simulated people and `none` never send `RESET`, so an e-stop
+    /// latched under them holds the plant for good.
+    pub fn can_reset_e_stop(&self) -> bool {
+        matches!(self.operator.as_str(), "keyboard" | "gamepad")
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -241,6 +248,15 @@ pub struct SupervisorSection {
     /// Split placement: CPUs of the learner (empty = every allowed CPU not in
     /// `control_cpus`).
     pub learner_cpus: Vec<usize>,
+    /// Progress watch: a run whose environment steps do not advance, or one of whose
+    /// processes sends no heartbeat, for this long while every process is alive is stopped
+    /// as stuck, naming the role (s; 0 = never). A restart starts the clock again.
+    pub stall_s: u64,
+    /// Progress watch: the learner taking no transitions while the actor has some for it,
+    /// or the actor holding a lockstep step for the learner's updates
+    /// (`actor.max_update_lag`), for this long stops the run (s; 0 = never). Generous: a
+    /// healthy learner may be slow (IBRL's BC pre-training makes no RL updates).
+    pub learner_stall_s: u64,
 }
 
 /// Process placement on CPUs (`[supervisor] cpu_placement`).
@@ -265,6 +281,8 @@ impl Default for SupervisorSection {
             cpu_placement: CpuPlacement::Auto,
             control_cpus: Vec::new(),
             learner_cpus: Vec::new(),
+            stall_s: 300,
+            learner_stall_s: 600,
         }
     }
 }

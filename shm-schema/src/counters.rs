@@ -9,7 +9,7 @@ use bytemuck::{Pod, Zeroable};
 use crate::{Heartbeat, Role};
 
 /// Slots of [`Heartbeat::counters`].
-pub const HEARTBEAT_COUNTERS: usize = 8;
+pub const HEARTBEAT_COUNTERS: usize = 10;
 
 /// A role's named heartbeat counters.
 pub trait RoleCounters: Pod + Default {
@@ -137,7 +137,20 @@ role_counters! {
         intervention_steps,
         episodes,
         successes,
+        /// What the actor is waiting on the learner for right now
+        /// ([`ActorCounters::WAITING_FOR_LEARNER`], [`ActorCounters::WAITING_FOR_UPDATES`]),
+        /// 0 when it is not waiting. (A send blocked on a full transition queue cannot say
+        /// so: the actor's heartbeat stops instead.)
+        waiting_on_learner: level,
     }
+}
+
+impl ActorCounters {
+    /// `waiting_on_learner`: transitions are queued and no learner is connected.
+    pub const WAITING_FOR_LEARNER: u64 = 1;
+    /// `waiting_on_learner`: lockstep, the learner is more than `actor.max_update_lag`
+    /// updates behind, so the actor holds the step.
+    pub const WAITING_FOR_UPDATES: u64 = 2;
 }
 
 role_counters! {
@@ -180,6 +193,9 @@ role_counters! {
         missed_deadlines,
         e_stops,
         heartbeats_lost,
+        /// The reason (`shm_schema::Reason` as a number) of the e-stop latched now, 0 when
+        /// none is latched.
+        e_stop_latched: level,
     }
 }
 
@@ -194,16 +210,27 @@ mod tests {
         let c = ActorCounters::in_slots(&mut h.counters);
         c.steps = 7;
         c.successes = 3;
-        assert_eq!(h.counters, [7, 0, 0, 0, 0, 0, 0, 3]);
+        assert_eq!(h.counters, [7, 0, 0, 0, 0, 0, 0, 3, 0, 0]);
         assert_eq!(h.counters_of::<ActorCounters>().successes, 3);
         assert_eq!(counter_names(Role::Actor)[7], "successes");
 
         let mut h = Heartbeat::zeroed();
         SimhostCounters::in_slots(&mut h.counters).successes = 5;
-        assert_eq!(h.counters, [0, 0, 0, 5, 0, 0, 0, 0]);
+        assert_eq!(h.counters, [0, 0, 0, 5, 0, 0, 0, 0, 0, 0]);
         assert_eq!(
             counter_names(Role::Simhost),
-            ["steps", "episodes", "holds", "successes", "", "", "", ""]
+            [
+                "steps",
+                "episodes",
+                "holds",
+                "successes",
+                "",
+                "",
+                "",
+                "",
+                "",
+                ""
+            ]
         );
     }
 
@@ -211,14 +238,26 @@ mod tests {
     fn levels_are_marked_where_the_counter_is_declared() {
         assert_eq!(
             counter_levels(Role::Learner),
-            [false, true, true, true, true, false, true, true]
+            [
+                false, true, true, true, true, false, true, true, false, false
+            ]
         );
         assert_eq!(
             counter_levels(Role::Actor),
-            [false, false, false, true, false, false, false, false]
+            [
+                false, false, false, true, false, false, false, false, true, false
+            ]
         );
         assert!(counter_levels(Role::Teleop)[2]);
-        assert!(!counter_levels(Role::Watchdog).contains(&true));
+        // Only whether an e-stop is latched now.
+        assert_eq!(
+            counter_levels(Role::Watchdog)
+                .iter()
+                .filter(|&&l| l)
+                .count(),
+            1
+        );
+        assert!(counter_levels(Role::Watchdog)[8]);
         assert!(!counter_levels(Role::Simhost).contains(&true));
     }
 }

@@ -656,12 +656,12 @@ pub const fn layout_hash() -> u64 {
     // What each counter slot means: reordering or resizing a role's counters changes it.
     ty!(SimhostCounters; steps, episodes, holds, successes);
     ty!(ActorCounters; steps, transitions_sent, backpressure_waits, weights_version,
-        weight_swaps, intervention_steps, episodes, successes);
+        weight_swaps, intervention_steps, episodes, successes, waiting_on_learner);
     ty!(LearnerCounters; transitions_received, updates, updates_per_s_x100, weights_version,
         checkpoints, seq_gaps, online_len, intervention_len);
     ty!(TeleopCounters; steps, intervention_steps, segments, refused);
     ty!(WatchdogCounters; commands, vetoes, violations, segments_refused, holds,
-        missed_deadlines, e_stops, heartbeats_lost);
+        missed_deadlines, e_stops, heartbeats_lost, e_stop_latched);
     h
 }
 

@@ -61,7 +61,7 @@ struct Proc {
 #[derive(Clone, Copy, Default)]
 pub struct Beats {
     pub last: [Option<Heartbeat>; 5],
-    carried: [[u64; 8]; 5],
+    carried: [[u64; shm_schema::counters::HEARTBEAT_COUNTERS]; 5],
 }
 
 impl Beats {
@@ -410,6 +410,9 @@ pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
     let mut last_print = Instant::now();
     let stopped_because;
     let mut failed: Option<String> = None;
+    // Ends a run that stops progressing (crate::watch).
+    let mut watch = crate::watch::Watch::new(crate::watch::Bounds::of(&s.cfg));
+    let mut latched = None;
     loop {
         // Start (or restart) what is due.
         for p in procs.iter_mut() {
@@ -485,6 +488,36 @@ pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
             stopped_because = format!("failed: {f}");
             break;
         }
+        let pids = std::array::from_fn(|k| {
+            procs
+                .iter()
+                .find(|p| p.role as usize == k)
+                .and_then(|p| p.child.as_ref().map(|c| c.id()))
+        });
+        let seen = crate::watch::Observation::of(&beats, pids);
+        // A latched e-stop is said at once, not only on the next progress line.
+        let now_latched = crate::watch::latched_e_stop(&seen.watchdog);
+        if now_latched != latched {
+            latched = now_latched;
+            let line = match latched {
+                Some(why) => format!(
+                    "E-STOP latched ({}: {})",
+                    why.name(),
+                    crate::watch::e_stop_cause(why)
+                ),
+                None => "e-stop reset".into(),
+            };
+            tracing_line(&s.run_dir, &line);
+            if s.progress == Progress::Terminal {
+                eprintln!("gains: {line}");
+            }
+        }
+        if let Some(stuck) = watch.observe(t0.elapsed(), &seen) {
+            tracing_line(&s.run_dir, &format!("progress watch: {stuck}"));
+            stopped_because = format!("stuck: {stuck}");
+            failed = Some(stuck.to_string());
+            break;
+        }
         if let Some(cb) = s.on_tick.as_mut() {
             let mut pid_of = |r: Role| {
                 procs
@@ -546,7 +579,11 @@ pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
         serde_json::to_string_pretty(&summary)?,
     )?;
     if let Some(f) = failed {
-        bail!("run stopped: {f} (see {}/logs)", s.run_dir.display());
+        bail!(
+            "run stopped: {f} (everything written so far is kept; see {}/logs and \
+             summary.json)",
+            s.run_dir.display()
+        );
     }
     Ok(summary)
 }
@@ -588,7 +625,8 @@ pub fn progress_line(b: &Beats, wall_s: f64) -> String {
     let actor = b.totals::<ActorCounters>();
     let learner = b.totals::<LearnerCounters>();
     let (steps, eps) = (actor.steps, actor.episodes);
-    format!(
+    let watchdog = b.totals::<WatchdogCounters>();
+    let mut line = format!(
         "{:>7.1} s  steps {:>6}  episodes {:>4}  success {:>5.1} %  intervention {:>5.1} %  \
          updates {:>6} ({:>5.1}/s)  weights v{}  violations {}",
         wall_s,
@@ -599,8 +637,12 @@ pub fn progress_line(b: &Beats, wall_s: f64) -> String {
         learner.updates,
         learner.updates_per_s_x100 as f64 / 100.0,
         actor.weights_version,
-        b.totals::<WatchdogCounters>().violations,
-    )
+        watchdog.violations,
+    );
+    if let Some(why) = crate::watch::latched_e_stop(&watchdog) {
+        line += &format!("  E-STOP latched ({})", why.name());
+    }
+    line
 }
 
 /// `gains status`: the live processes of a run, their counters, rates and weight versions.
@@ -661,6 +703,23 @@ pub fn status(run_dir: &Path, listen: Duration) -> Result<String> {
             }
         }
         out += "\n";
+    }
+    if let Some(h) = last[Role::Watchdog as usize]
+        && let Some(why) = crate::watch::latched_e_stop(&h.counters_of::<WatchdogCounters>())
+    {
+        let reset = if cfg.teleop.can_reset_e_stop() {
+            format!("the {} operator's reset clears it", cfg.teleop.operator)
+        } else {
+            format!(
+                "operator `{}` cannot reset it: the supervisor ends the run",
+                cfg.teleop.operator
+            )
+        };
+        out += &format!(
+            "  E-STOP latched ({}: {}); {reset}\n",
+            why.name(),
+            crate::watch::e_stop_cause(why)
+        );
     }
     Ok(out)
 }

@@ -9,6 +9,7 @@ mod plot;
 mod report;
 mod runfolder;
 mod validate;
+mod watch;
 
 use std::path::PathBuf;
 

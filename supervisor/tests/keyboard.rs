@@ -357,3 +357,122 @@ fn keyboard_operator_in_tmux_intervenes_releases_and_is_refused_past_n_interv() 
         t_start.elapsed().as_secs_f64()
     );
 }
+
+/// `gains status --run DIR` (listening one second).
+fn status_of(dir: &Path) -> String {
+    let o = Command::new(env!("CARGO_BIN_EXE_gains"))
+        .args(["status", "--listen", "1", "--run"])
+        .arg(dir)
+        .output()
+        .expect("running gains status");
+    String::from_utf8_lossy(&o.stdout).into_owned() + &String::from_utf8_lossy(&o.stderr)
+}
+
+#[test]
+fn an_operator_e_stop_shows_in_status_and_on_the_progress_line_and_only_a_reset_clears_it() {
+    let dir: PathBuf = std::env::temp_dir().join(format!("gains-kbd-estop-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.with_extension("toml");
+    // Long episodes, an idle learner; the progress watch's stall bound is short, so a
+    // latched e-stop that a person can reset would end the run if the watch took it for a
+    // stall.
+    std::fs::write(
+        &cfg,
+        "[run]\nepisode_len = 100000\n\n[learner]\nwarmup = 1000000\n\n\
+         [supervisor]\nstall_s = 20\n",
+    )
+    .unwrap();
+    let exit_file = dir.join("exit_code");
+    let command = format!(
+        "{} train --operator keyboard --mode realtime --steps 1000000 --eval-trials 0 \
+         --config {} --out {} 2> {}; echo $? > {}",
+        quote(Path::new(env!("CARGO_BIN_EXE_gains"))),
+        quote(&cfg),
+        quote(&dir),
+        quote(&dir.with_extension("stderr")),
+        quote(&exit_file),
+    );
+    let tmux = Tmux::start(&format!("gains-kbd-estop-{}", std::process::id()), &command);
+    wait_for(&tmux, START, "the run's config.toml", || {
+        RunConfig::load(&dir.join("config.toml")).ok()
+    });
+    wait_for(
+        &tmux,
+        START,
+        "the screen to show the policy stepping",
+        || {
+            let s = tmux.screen();
+            (s.contains("in control: POLICY") && screen_step(&s).is_some_and(|n| n > 3))
+                .then_some(())
+        },
+    );
+    let status = status_of(&dir);
+    assert!(!status.contains("E-STOP"), "{status}");
+
+    // e: latched. The screen, gains status and the progress line say so.
+    tmux.send("e");
+    wait_for(&tmux, EFFECT, "the screen to show the e-stop", || {
+        tmux.screen().contains("E-STOP").then_some(())
+    });
+    let status = wait_for(&tmux, EFFECT, "gains status to show the e-stop", || {
+        let s = status_of(&dir);
+        s.contains("E-STOP latched").then_some(s)
+    });
+    assert!(status.contains("operator"), "{status}");
+    assert!(status.contains("reset clears it"), "{status}");
+    let log = dir.join("logs/supervisor.log");
+    wait_for(&tmux, EFFECT, "a progress line with the e-stop", || {
+        let text = std::fs::read_to_string(&log).unwrap_or_default();
+        text.lines()
+            .any(|l| l.contains(" steps ") && l.contains("E-STOP latched (operator)"))
+            .then_some(())
+    });
+    // The plant stays stopped for longer than the stall bound: a person's e-stop is no
+    // stall (the run is still there when the stop is reset).
+    let seen_at = std::fs::read_to_string(&log).unwrap_or_default().len();
+    wait_for(
+        &tmux,
+        Duration::from_secs(120),
+        "progress lines for longer than the stall bound",
+        || {
+            let text = std::fs::read_to_string(&log).unwrap_or_default();
+            let later = text.get(seen_at..).unwrap_or_default();
+            // One every 2 s: 12 of them span more than the 20 s bound.
+            (later
+                .lines()
+                .filter(|l| l.contains("E-STOP latched"))
+                .count()
+                >= 12)
+                .then_some(())
+        },
+    );
+    assert!(
+        !exit_file.exists(),
+        "the run ended during a resettable e-stop: {}",
+        std::fs::read_to_string(dir.with_extension("stderr")).unwrap_or_default()
+    );
+
+    // r: a fault reset; gains status shows no e-stop any more, and the plant steps again.
+    tmux.send("r");
+    wait_for(&tmux, EFFECT, "gains status without the e-stop", || {
+        let s = status_of(&dir);
+        (!s.contains("E-STOP") && s.contains("watchdog")).then_some(())
+    });
+    let log_text = std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(log_text.contains("e-stop reset"), "{log_text}");
+
+    tmux.send("q");
+    let code = wait_for(&tmux, EFFECT, "gains to exit after q", || {
+        std::fs::read_to_string(&exit_file).ok()
+    });
+    let stderr = std::fs::read_to_string(dir.with_extension("stderr")).unwrap_or_default();
+    assert_eq!(code.trim(), "0", "gains failed: {stderr}");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["stopped_because"], "stopped", "{summary}");
+    for p in [dir.with_extension("toml"), dir.with_extension("stderr")] {
+        let _ = std::fs::remove_file(p);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

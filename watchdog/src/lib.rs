@@ -97,7 +97,8 @@ pub fn kind_name(k: EventKind) -> &'static str {
     }
 }
 
-/// What the watchdog counted (the first eight go into its heartbeat as
+/// What the watchdog counted (the first eight, with the latched e-stop from
+/// [`Judge::counters`], go into its heartbeat as
 /// `shm_schema::WatchdogCounters`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Stats {
@@ -130,6 +131,7 @@ impl Stats {
             missed_deadlines: self.missed_deadlines,
             e_stops: self.e_stops,
             heartbeats_lost: self.heartbeats_lost,
+            e_stop_latched: 0,
         }
     }
 }
@@ -165,6 +167,8 @@ pub struct Judge {
     /// The current intervention segment was refused: keep applying the policy until it ends.
     refusing: bool,
     latched: bool,
+    /// Why the latched e-stop latched (`Reason::None` while none is).
+    latched_why: Reason,
     /// A fault reset ends the stopped episode with the next command.
     terminate_next: bool,
     consecutive_misses: u32,
@@ -208,6 +212,7 @@ impl Judge {
             in_segment: false,
             refusing: false,
             latched: false,
+            latched_why: Reason::None,
             terminate_next: false,
             consecutive_misses: 0,
             stopped_here: false,
@@ -228,6 +233,19 @@ impl Judge {
     }
     pub fn latched(&self) -> bool {
         self.latched
+    }
+
+    /// The heartbeat's counters: [`Stats::counters`] and the e-stop latched now (its reason),
+    /// so the supervisor can tell a latched plant from a slow one.
+    pub fn counters(&self) -> WatchdogCounters {
+        WatchdogCounters {
+            e_stop_latched: if self.latched {
+                self.latched_why as u64
+            } else {
+                0
+            },
+            ..self.stats.counters()
+        }
     }
     /// Intervention segments started in the current episode.
     pub fn segments(&self) -> u32 {
@@ -308,6 +326,7 @@ impl Judge {
         }
         if i.requests & intervention::RESET != 0 && self.latched {
             self.latched = false;
+            self.latched_why = Reason::None;
             self.consecutive_misses = 0;
             self.stats.fault_resets += 1;
             self.event(EventKind::FaultReset, Reason::Operator, i.operator, now);
@@ -349,6 +368,7 @@ impl Judge {
 
     fn latch(&mut self, why: Reason, now: u64) {
         self.latched = true;
+        self.latched_why = why;
         self.stats.e_stops += 1;
         self.event(EventKind::EStop, why, 0, now);
     }
@@ -785,7 +805,7 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> anyhow::Result<()> {
         if flush {
             log.flush().context("flushing events.csv")?;
         }
-        *heartbeat.counters() = judge.stats().counters();
+        *heartbeat.counters() = judge.counters();
         heartbeat.tick()?;
     }
     log.flush().context("flushing events.csv")?;
@@ -1092,6 +1112,8 @@ mod tests {
                 .is_none()
         );
         assert!(j.latched());
+        // The heartbeat says so, with its reason (the supervisor's progress watch reads it).
+        assert_eq!(j.counters().e_stop_latched, Reason::Operator as u64);
         let c = j.on_action(&action(&f, Source::Policy), 0).unwrap();
         assert_eq!(verdict(&c), Verdict::EStop);
         assert_eq!(Reason::from_u32(c.reason), Reason::EStop);
@@ -1116,6 +1138,8 @@ mod tests {
             .on_intervention(&operator(&frame(1, 8, 0), intervention::RESET), 0)
             .unwrap();
         assert!(!j.latched());
+        assert_eq!(j.counters().e_stop_latched, 0);
+        assert_eq!(j.counters().e_stops, 1);
         assert_eq!(verdict(&c), Verdict::Terminate);
         assert_eq!(Reason::from_u32(c.reason), Reason::EStop);
         assert_eq!(
@@ -1301,6 +1325,7 @@ mod tests {
             }
         }
         assert!(j.latched());
+        assert_eq!(j.counters().e_stop_latched, Reason::MissedDeadline as u64);
         assert_eq!(
             kinds(&mut j).last(),
             Some(&(EventKind::EStop, Reason::MissedDeadline))
