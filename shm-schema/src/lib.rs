@@ -35,6 +35,7 @@
 
 pub mod config;
 pub mod counters;
+pub mod iox;
 pub mod process;
 pub mod service;
 pub use counters::{
@@ -685,6 +686,9 @@ pub enum SchemaError {
     BadPrefix(String),
     #[error("iceoryx2: {0}")]
     Ipc(String),
+    /// A shared file that is not this user's alone, or damaged (see [`iox`]).
+    #[error("{0}")]
+    Unsafe(String),
 }
 
 fn ipc<E: core::fmt::Debug>(what: &str) -> impl FnOnce(E) -> SchemaError + '_ {
@@ -717,6 +721,9 @@ fn clock_ns(clock: libc::clockid_t) -> u64 {
 pub struct Bus<S: Service> {
     pub node: Node<S>,
     prefix: String,
+    /// What was repaired before the node could be made (a damaged iceoryx2 management
+    /// file, see [`iox`]), for the caller to report.
+    repaired: Vec<String>,
 }
 
 impl<S: Service> Bus<S> {
@@ -733,16 +740,66 @@ impl<S: Service> Bus<S> {
         set_log_level_from_env_or(LogLevel::Error);
         let name =
             NodeName::new(&format!("gains-{prefix}-{node_name}")).map_err(ipc("node name"))?;
-        let node = NodeBuilder::new()
-            .name(&name)
-            // Signals belong to the process (signal-hook), not to iceoryx2.
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<S>()
-            .map_err(ipc("creating the node"))?;
+        iox::ensure_root()?;
+        let create = || {
+            NodeBuilder::new()
+                .name(&name)
+                .config(iox::config())
+                // Signals belong to the process (signal-hook), not to iceoryx2.
+                .signal_handling_mode(SignalHandlingMode::Disabled)
+                .create::<S>()
+        };
+        let mut repaired = iox::check_mgmt()?;
+        let node = match create() {
+            Ok(n) => n,
+            Err(e) => {
+                // Damaged meanwhile? Repair it and try once more; else say which file it is.
+                let fixed = iox::check_mgmt()?;
+                let none = fixed.is_empty();
+                repaired.extend(fixed);
+                match (none, e) {
+                    (false, _) => create().map_err(ipc("creating the node"))?,
+                    (true, iceoryx2::node::NodeCreationFailure::UnableToGenerateUniqueNodeId) => {
+                        let files = iox::mgmt_files();
+                        let names = files
+                            .iter()
+                            .map(|p| p.display().to_string())
+                            .collect::<Vec<_>>()
+                            .join(" ");
+                        return Err(SchemaError::Ipc(format!(
+                            "creating the node: UnableToGenerateUniqueNodeId: iceoryx2's \
+                             management file ({}) cannot be used; clear it with `rm {}` (no \
+                             gains run of yours may be running) and start again",
+                            if names.is_empty() {
+                                "none found"
+                            } else {
+                                names.as_str()
+                            },
+                            if names.is_empty() {
+                                format!("{}/{}*", iox::SHM_DIR, iox::file_prefix())
+                            } else {
+                                names.clone()
+                            }
+                        )));
+                    }
+                    (true, e) => return Err(ipc("creating the node")(e)),
+                }
+            }
+        };
+        iox::secure_mgmt()?;
+        for r in &repaired {
+            tracing::warn!("{r}");
+        }
         Ok(Self {
             node,
             prefix: prefix.into(),
+            repaired,
         })
+    }
+
+    /// What had to be repaired before this node could be made (see [`iox`]).
+    pub fn repaired(&self) -> &[String] {
+        &self.repaired
     }
 
     pub fn prefix(&self) -> &str {
@@ -961,8 +1018,9 @@ pub fn hand_off() {
 /// many dead nodes were cleaned.
 pub fn clean_stale() -> Result<usize, SchemaError> {
     set_log_level_from_env_or(LogLevel::Error);
+    iox::ensure_root()?;
     let mut dead = Vec::new();
-    Node::<Ipc>::list(Config::global_config(), |state| {
+    Node::<Ipc>::list(iox::config(), |state| {
         if let NodeState::Dead(view) = state {
             dead.push(view);
         }
@@ -981,9 +1039,10 @@ pub fn clean_stale() -> Result<usize, SchemaError> {
 /// Names of the live (ipc) services of a run, for tests and `gains status`.
 pub fn services_of(prefix: &str) -> Result<Vec<String>, SchemaError> {
     set_log_level_from_env_or(LogLevel::Error);
+    iox::ensure_root()?;
     let want = format!("gains/{prefix}/");
     let mut out = Vec::new();
-    <Ipc as Service>::list(Config::global_config(), |s| {
+    <Ipc as Service>::list(iox::config(), |s| {
         let name = s.static_details.name().to_string();
         if name.starts_with(&want) {
             out.push(name);
@@ -997,9 +1056,10 @@ pub fn services_of(prefix: &str) -> Result<Vec<String>, SchemaError> {
 /// Nodes of a run (alive or dead), by node name, for tests and `gains status`.
 pub fn nodes_of(prefix: &str) -> Result<Vec<(String, bool)>, SchemaError> {
     set_log_level_from_env_or(LogLevel::Error);
+    iox::ensure_root()?;
     let want = format!("gains-{prefix}-");
     let mut out = Vec::new();
-    Node::<Ipc>::list(Config::global_config(), |state| {
+    Node::<Ipc>::list(iox::config(), |state| {
         match &state {
             NodeState::Alive(v) => {
                 if let Some(d) = v.details()

@@ -392,6 +392,12 @@ pub fn supervise(mut s: Supervise) -> Result<RunSummary> {
         role_binary(&s.bin_dir, r)?;
     }
     let bus = Bus::<shm_schema::Ipc>::new(&s.cfg.run.prefix, "supervisor")?;
+    for r in bus.repaired() {
+        tracing_line(&s.run_dir, r);
+        if s.progress == Progress::Terminal {
+            eprintln!("gains: {r}");
+        }
+    }
     let beats_sub = bus.subscriber::<Heartbeat>(Channel::Heartbeat)?;
     let sc = s.cfg.supervisor.clone();
     let window = Duration::from_secs(sc.restart_window_s);
