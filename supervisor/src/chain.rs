@@ -82,7 +82,7 @@ impl Chain {
     /// Where the chain stands, if the plant holds an episode's first frame.
     pub fn start(&self, salt: u64) -> Option<Start> {
         let f = &self.plant.frame;
-        f.has(shm_schema::frame::FIRST).then(|| Start {
+        f.has(shm_schema::frame::FIRST).then_some(Start {
             episode: f.id.episode,
             prev_end: f.prev_end,
             prev_reason: f.prev_reason,
