@@ -699,6 +699,16 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
         "[agent] act_dim = {driven}, but {} has {n_cont} continuous action components",
         opt.task.name()
     );
+    let last = opt.out.join("checkpoints").join("latest.safetensors");
+    if opt.resume && last.exists() {
+        bail!(
+            "--resume: the run in {} is finished ({} is its final checkpoint); nothing was \
+             changed. `gains eval --run {}` evaluates it; --overwrite starts it over",
+            opt.out.display(),
+            last.display(),
+            opt.out.display()
+        );
+    }
     let point = if opt.resume {
         read_resume_point(opt)?
     } else {

@@ -461,21 +461,23 @@ pub fn checkpoint_info(path: &Path) -> Result<CheckpointInfo> {
     })
 }
 
-/// `key = value` pairs of a config, nested tables as `table.key`.
-fn flat(cfg: &AgentConfig) -> Result<Vec<(String, toml::Value)>> {
-    fn walk(prefix: &str, t: &toml::Table, out: &mut Vec<(String, toml::Value)>) {
-        for (k, v) in t {
-            let key = if prefix.is_empty() {
-                k.clone()
-            } else {
-                format!("{prefix}.{k}")
-            };
-            match v {
-                toml::Value::Table(t) => walk(&key, t, out),
-                v => out.push((key, v.clone())),
-            }
+/// `key = value` pairs of a table, nested tables as `table.key`.
+fn walk(prefix: &str, t: &toml::Table, out: &mut Vec<(String, toml::Value)>) {
+    for (k, v) in t {
+        let key = if prefix.is_empty() {
+            k.clone()
+        } else {
+            format!("{prefix}.{k}")
+        };
+        match v {
+            toml::Value::Table(t) => walk(&key, t, out),
+            v => out.push((key, v.clone())),
         }
     }
+}
+
+/// [`walk`] of an agent config.
+fn flat(cfg: &AgentConfig) -> Result<Vec<(String, toml::Value)>> {
     let t: toml::Table = toml::from_str(&cfg.to_toml_string()?)?;
     let mut out = vec![];
     walk("", &t, &mut out);
@@ -565,17 +567,9 @@ pub fn eval_config(run: &Path, ck: &Path, file: &toml::Table) -> Result<AgentCon
 }
 
 fn flat_keys(prefix: &str, t: &toml::Table, out: &mut Vec<String>) {
-    for (k, v) in t {
-        let key = if prefix.is_empty() {
-            k.clone()
-        } else {
-            format!("{prefix}.{k}")
-        };
-        match v {
-            toml::Value::Table(t) => flat_keys(&key, t, out),
-            _ => out.push(key),
-        }
-    }
+    let mut pairs = vec![];
+    walk(prefix, t, &mut pairs);
+    out.extend(pairs.into_iter().map(|(k, _)| k));
 }
 
 /// The last `updates` value `metrics.csv` records (its first column), if any row.

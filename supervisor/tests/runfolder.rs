@@ -139,9 +139,9 @@ fn an_existing_run_is_refused_continued_only_where_possible_or_moved_aside() {
             "--overwrite",
         ],
     );
-    // The in-process trainer cannot continue a run, and says so instead of starting over.
+    // A finished in-process run has nothing to continue, and says so instead of starting over.
     let o = in_process(&dir, &["--resume"]);
-    assert_fails_saying(&o, &["--resume", "multi-process runs only"]);
+    assert_fails_saying(&o, &["--resume", "is finished", "nothing was changed"]);
     let o = gains()
         .args(["train", "--resume", "--overwrite", "--out"])
         .arg(&dir)
