@@ -41,8 +41,8 @@ pub const SCHEMA: &str = "gains-experiment-1";
 const LOCK: &str = ".experiment.lock";
 
 /// The default `--jobs`: two concurrent in-process runs serve this 2-core machine better than
-/// one (docs/experiments/2026-12-20-experiment-jobs.md: 1.7-1.9x the env steps per second in
-/// total).
+/// one (docs/experiments/2026-12-22-experiment-jobs.md: the smoke grid in 73 s against 123 s
+/// with one, 84 s with three).
 pub const DEFAULT_JOBS: usize = 2;
 
 #[derive(clap::Args)]
@@ -190,7 +190,7 @@ pub struct Spec {
     steps: BTreeMap<String, u64>,
     eval_every: BTreeMap<String, u64>,
     pub eval_trials: u32,
-    /// `rule` or `none`.
+    /// An automated operator: `rule`, `none` or a simulated person (`sim-*`).
     pub operator: String,
     pub warmup: Option<u64>,
     pub utd: Option<u32>,
@@ -404,10 +404,18 @@ impl Spec {
             bail!("{}: eval_trials must be positive", file.display());
         }
         let operator = decl.operator.clone().unwrap_or_else(|| "rule".into());
-        if operator != "rule" && operator != "none" {
+        const OPERATORS: [&str; 5] = [
+            "rule",
+            "none",
+            "sim-ideal",
+            "sim-consistent",
+            "sim-inconsistent",
+        ];
+        if !OPERATORS.contains(&operator.as_str()) {
             bail!(
-                "{}: operator {operator:?}: the in-process trainer takes `rule` or `none`",
-                file.display()
+                "{}: operator {operator:?}: an experiment's operator is automated, one of {}",
+                file.display(),
+                OPERATORS.join(", ")
             );
         }
         let mut variants = Vec::new();

@@ -222,6 +222,7 @@ fn draw_curves<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, f: &Curves) -> 
             .axis_desc_style((FONT, 17))
             .x_labels(6)
             .y_labels(6)
+            .y_label_formatter(&tick)
             .x_label_formatter(&|x| {
                 if x_max >= 2000.0 {
                     format!("{}k", (x / 100.0).round() / 10.0)
@@ -317,6 +318,7 @@ fn draw_bars<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, f: &Bars) -> Resu
             .label_style((FONT, 15))
             .axis_desc_style((FONT, 17))
             .y_labels(6)
+            .y_label_formatter(&tick)
             .light_line_style(RGBColor(235, 235, 235))
             .draw()
             .map_err(err)?;
@@ -409,4 +411,13 @@ pub fn bars(stem: &Path, f: &Bars) -> Result<()> {
     let svg = stem.with_extension("svg");
     draw_bars(SVGBackend::new(&svg, dim).into_drawing_area(), f)
         .with_context(|| format!("drawing {}", svg.display()))
+}
+
+/// A y tick: whole numbers without decimals (they crowded the axis), small ones with two.
+fn tick(y: &f64) -> String {
+    if y.abs() >= 10.0 || y.fract() == 0.0 {
+        format!("{y:.0}")
+    } else {
+        format!("{y:.2}")
+    }
 }
