@@ -104,9 +104,13 @@ fn a_killed_in_process_run_resumes_exactly_where_an_uninterrupted_one_would_be()
         "the run finished before the kill"
     );
 
-    // Without --resume the folder is refused; with it the run continues.
+    // Without --resume the folder is refused; a resume with other options too, naming them;
+    // with the run's own options it continues.
     let refused = train(&cut, &[]).output().unwrap();
     assert!(!refused.status.success());
+    let o = train(&cut, &["--resume", "--utd", "3"]).output().unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("options the run"), "{e}");
     let o = train(&cut, &["--resume"]).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 
@@ -137,8 +141,8 @@ fn a_killed_in_process_run_resumes_exactly_where_an_uninterrupted_one_would_be()
     assert_eq!(a.0.flags, b.0.flags, "online labels");
     assert_eq!(a.1.obs, b.1.obs, "intervention observations");
 
-    // A resume with other options is refused, naming them.
-    let o = train(&cut, &["--resume", "--utd", "3"]).output().unwrap();
+    // Finished: a further --resume has nothing to continue.
+    let o = train(&cut, &["--resume"]).output().unwrap();
     let e = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && e.contains("options the run"), "{e}");
+    assert!(!o.status.success() && e.contains("is finished"), "{e}");
 }
