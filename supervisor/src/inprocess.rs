@@ -68,6 +68,13 @@ pub struct EvalPoint {
     pub train_violation_rate: f64,
     /// Share of the window's environment steps under expert control.
     pub intervention_ratio: f64,
+    /// Mean over the window's training episodes of each one's expert share of its steps.
+    pub episode_intervention_ratio: f64,
+    /// Mean length of the window's training episodes, the maximum length for those
+    /// completed with intervention.
+    pub train_episode_len: f64,
+    /// Success over the most recent 10 training episodes (the paper's real-robot measure).
+    pub recent10_success_rate: f64,
     /// Share of the policy's own (exploring) steps that commanded the gripper closed.
     pub grip_close_rate: f64,
     /// Means over the window's updates (0 before the first update).
@@ -94,6 +101,11 @@ struct Window {
     interv_steps: u64,
     policy_steps: u64,
     grip_close: u64,
+    /// Per training episode (the paper's "Metrics"): the sum over episodes of each one's
+    /// expert share of its steps, and of its length with the maximum length for an episode
+    /// completed with intervention.
+    episode_interv: f64,
+    episode_len: f64,
     updates: u32,
     critic_loss: f64,
     gripper_loss: f64,
@@ -119,7 +131,11 @@ impl Window {
 
 const METRICS_HEADER: &str = "env_steps,updates,train_episodes,train_return,train_success_rate,\
 train_violation_rate,intervention_ratio,grip_close_rate,critic_loss,gripper_loss,actor_loss,\
-log_pi,target_mean,alpha,eval_success_rate,eval_violation_rate,eval_episode_len,wall_s";
+log_pi,target_mean,alpha,eval_success_rate,eval_violation_rate,eval_episode_len,\
+episode_intervention_ratio,train_episode_len,recent10_success_rate,wall_s";
+
+/// Training episodes the real-robot success rate looks back over (the paper's "Metrics").
+const RECENT: usize = 10;
 
 #[derive(Clone, Debug, Serialize)]
 pub struct TrainReport {
@@ -590,6 +606,7 @@ struct ResumePoint {
     violations: u64,
     alpha: f32,
     window: Window,
+    recent: std::collections::VecDeque<bool>,
     curve: Vec<EvalPoint>,
     wall_s: f64,
     buffers: (u64, u64),
@@ -789,6 +806,8 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
     let mut synced = 0u64;
     let mut last = agents::UpdateStats::default();
     let mut ep_return = 0.0f64;
+    let (mut ep_steps, mut ep_interv) = (0u64, 0u64);
+    let mut recent = std::collections::VecDeque::with_capacity(RECENT + 1);
     let mut win = Window::default();
     let mut obs_stats = ObsStats::default();
     let mut points = 0u64;
@@ -798,6 +817,7 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
         (interv_steps, violations) = (p.interv_steps, p.violations);
         last.alpha = p.alpha;
         win = p.window;
+        recent = p.recent;
         curve = p.curve;
         points = p.points;
         start -= std::time::Duration::from_secs_f64(p.wall_s);
@@ -845,7 +865,18 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
             win.episodes += 1;
             win.successes += u32::from(success);
             win.violations += u32::from(violated);
+            win.episode_interv += ep_interv as f64 / ep_steps.max(1) as f64;
+            win.episode_len += if success && ep_interv > 0 {
+                f64::from(spec.episode_len)
+            } else {
+                ep_steps as f64
+            };
+            recent.push_back(success);
+            if recent.len() > RECENT {
+                recent.pop_front();
+            }
             ep_return = 0.0;
+            (ep_steps, ep_interv) = (0, 0);
             if due_point {
                 due_point = false;
                 points += 1;
@@ -878,6 +909,7 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                     violations,
                     alpha: last.alpha,
                     window: std::mem::take(&mut win),
+                    recent: recent.clone(),
                     curve: curve.clone(),
                     wall_s: start.elapsed().as_secs_f64(),
                     buffers: learner.buffers.pushed(),
@@ -899,6 +931,8 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
         win.steps += 1;
         win.interv_steps += u64::from(intervening);
         interv_steps += u64::from(intervening);
+        ep_steps += 1;
+        ep_interv += u64::from(intervening);
         if now.applied_source == shm_schema::Source::Policy as u32 {
             win.policy_steps += 1;
             win.grip_close += u64::from(discrete && c.action.policy[n_cont] == 1.0);
@@ -945,6 +979,10 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                 train_success_rate: f64::from(win.successes) / eps,
                 train_violation_rate: f64::from(win.violations) / eps,
                 intervention_ratio: win.interv_steps as f64 / win.steps.max(1) as f64,
+                episode_intervention_ratio: win.episode_interv / eps,
+                train_episode_len: win.episode_len / eps,
+                recent10_success_rate: recent.iter().filter(|&&x| x).count() as f64
+                    / recent.len().max(1) as f64,
                 grip_close_rate: win.grip_close as f64 / win.policy_steps.max(1) as f64,
                 critic_loss: win.mean(win.critic_loss),
                 gripper_loss: win.mean(win.gripper_loss),
@@ -966,7 +1004,7 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
             )?;
             writeln!(
                 metrics,
-                "{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.4},{:.4},{:.4},{:.3},{:.3},{:.5},{:.4},{:.4},{:.2},{:.1}",
+                "{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.4},{:.4},{:.4},{:.3},{:.3},{:.5},{:.4},{:.4},{:.2},{:.3},{:.2},{:.2},{:.1}",
                 p.env_steps,
                 p.updates,
                 p.train_episodes,
@@ -984,6 +1022,9 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                 p.success_rate,
                 p.violation_rate,
                 p.mean_episode_len,
+                p.episode_intervention_ratio,
+                p.train_episode_len,
+                p.recent10_success_rate,
                 p.wall_s
             )?;
             win = Window::default();

@@ -370,11 +370,20 @@ const METRICS: &[Metric] = &[
     },
     Metric {
         name: "intervention",
-        title: "Intervention ratio (expert steps per training step, per window)",
+        title: "Intervention ratio per training episode (its expert steps over its steps)",
         y_label: "intervention ratio (%)",
         from_eval: false,
-        column: "intervention_ratio",
+        column: "episode_intervention_ratio",
         scale: 100.0,
+        y_max: None,
+    },
+    Metric {
+        name: "train_episode_length",
+        title: "Training episode length (maximum length when completed with intervention)",
+        y_label: "steps",
+        from_eval: false,
+        column: "train_episode_len",
+        scale: 1.0,
         y_max: None,
     },
 ];
