@@ -35,6 +35,15 @@ use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use serde::Deserialize;
 use simhost::TaskId;
 
+/// The automated operators an experiment may use (a person needs real time).
+const OPERATORS: [&str; 5] = [
+    "rule",
+    "none",
+    "sim-ideal",
+    "sim-consistent",
+    "sim-inconsistent",
+];
+
 /// Marks an experiment's out folder (see the module documentation).
 pub const MARKER: &str = ".gains-experiment";
 pub const SCHEMA: &str = "gains-experiment-1";
@@ -127,6 +136,8 @@ struct VariantDecl {
     agent: toml::Table,
     #[serde(default)]
     ablation: toml::Table,
+    /// Another automated operator than the experiment's, for this variant's cells.
+    operator: Option<String>,
 }
 
 #[derive(Deserialize)]
@@ -159,6 +170,8 @@ pub struct Variant {
     pub methods: Option<Vec<Method>>,
     /// What `--agent` gets (the `[agent]` keys, `[ablation]` as a table of it).
     pub overrides: toml::Table,
+    /// The variant's operator (`None`: the experiment's).
+    pub operator: Option<String>,
 }
 
 impl Variant {
@@ -404,13 +417,6 @@ impl Spec {
             bail!("{}: eval_trials must be positive", file.display());
         }
         let operator = decl.operator.clone().unwrap_or_else(|| "rule".into());
-        const OPERATORS: [&str; 5] = [
-            "rule",
-            "none",
-            "sim-ideal",
-            "sim-consistent",
-            "sim-inconsistent",
-        ];
         if !OPERATORS.contains(&operator.as_str()) {
             bail!(
                 "{}: operator {operator:?}: an experiment's operator is automated, one of {}",
@@ -446,6 +452,15 @@ impl Spec {
                 }
                 overrides.insert("ablation".into(), toml::Value::Table(v.ablation.clone()));
             }
+            if let Some(op) = v.operator.as_deref().filter(|o| !OPERATORS.contains(o)) {
+                bail!(
+                    "{}: variant {}: operator {op:?}: an experiment's operator is automated, one \
+                     of {}",
+                    file.display(),
+                    v.name,
+                    OPERATORS.join(", ")
+                );
+            }
             let vm = match &v.methods {
                 Some(names) => Some(
                     parse_methods(names, file)
@@ -458,6 +473,7 @@ impl Spec {
                 label: v.label.clone().unwrap_or_else(|| v.name.clone()),
                 methods: vm,
                 overrides,
+                operator: v.operator.clone(),
             });
         }
         if variants.is_empty() {
@@ -466,6 +482,7 @@ impl Spec {
                 label: "default".into(),
                 methods: None,
                 overrides: toml::Table::new(),
+                operator: None,
             });
         }
         let out = out.unwrap_or_else(|| default_out(&name, quick));
@@ -635,6 +652,14 @@ impl Spec {
             .join(format!("{}.json", self.cell_id(c)))
     }
 
+    /// The operator of a cell: its variant's, else the experiment's.
+    pub fn operator_of(&self, c: &Cell) -> &str {
+        self.variants[c.variant]
+            .operator
+            .as_deref()
+            .unwrap_or(&self.operator)
+    }
+
     /// The flags of `gains train` for a cell (without --resume).
     pub fn train_args(&self, c: &Cell) -> Result<Vec<String>> {
         let mut a: Vec<String> = [
@@ -656,7 +681,7 @@ impl Spec {
         kv("--steps", c.steps.to_string());
         kv("--eval-every", self.eval_every_for(c.task).to_string());
         kv("--eval-trials", self.eval_trials.to_string());
-        kv("--operator", self.operator.clone());
+        kv("--operator", self.operator_of(c).to_string());
         if let Some(w) = self.warmup {
             kv("--warmup", w.to_string());
         }
@@ -767,10 +792,10 @@ pub fn config_differences(spec: &Spec, c: &Cell, cfg: &RunConfig) -> Vec<String>
     }
     let op = s("operator").unwrap_or_default();
     let op_kind = if op.starts_with("rule") { "rule" } else { &op };
-    if op_kind != spec.operator {
+    if op_kind != spec.operator_of(c) {
         d.push(format!(
             "[train] operator = {op:?} (the experiment: {:?})",
-            spec.operator
+            spec.operator_of(c)
         ));
     }
     if let Some(w) = spec.warmup

@@ -294,3 +294,36 @@ fn a_killed_experiment_continues_where_it_stopped() {
     assert!(!trash, "a .trash-<time> in {}", second.display());
     non_empty(&out.join("results.md"));
 }
+
+#[test]
+fn every_experiment_file_of_the_project_is_accepted_in_both_presets() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../experiments");
+    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+        .collect();
+    files.sort();
+    assert!(files.len() >= 6, "{files:?}");
+    let out = scratch("files");
+    for f in &files {
+        for quick in [false, true] {
+            let stem = f.file_stem().unwrap().to_string_lossy().to_string();
+            let o = gains()
+                .arg("experiment")
+                .arg(f)
+                .args(quick.then_some("--quick"))
+                .arg("--dry-run")
+                .arg("--out")
+                .arg(out.join(format!("{stem}-{quick}")))
+                .output()
+                .unwrap();
+            assert!(
+                o.status.success(),
+                "{} (quick {quick}): {}",
+                f.display(),
+                String::from_utf8_lossy(&o.stderr)
+            );
+        }
+    }
+}
