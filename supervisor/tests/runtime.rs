@@ -365,7 +365,9 @@ fn a_killed_run_is_cleaned_up_by_the_next_one() {
 fn realtime_watchdog_holds_within_two_periods_of_a_stalled_actor() {
     let dir = run_dir("stall");
     let _cleanup = Cleanup(dir.clone());
-    let cfg = write_config(&dir, "");
+    // The hold is what is tested: no e-stop latches however long a loaded machine takes to
+    // see it (an e-stop under operator `none` ends the run: tests/progress.rs).
+    let cfg = write_config(&dir, "\n[watchdog]\nestop_after_misses = 1000000\n");
     let mut child = spawn_long_run(&dir, &cfg, &["--mode", "realtime", "--operator", "none"]);
     let rc = wait_config(&dir, &mut child);
     let bus = Bus::<shm_schema::Ipc>::new(&rc.run.prefix, "test-stall").unwrap();
