@@ -231,6 +231,9 @@ pub struct EvalReport {
     /// Every episode (`gains eval --episodes`); not part of the JSON report.
     #[serde(skip)]
     pub episodes: Vec<EpisodeTrace>,
+    /// Each episode's (Q at the start, return), in trial order; not part of the JSON report.
+    #[serde(skip)]
+    pub starts: Vec<(f64, f64)>,
 }
 
 /// Which weights the deterministic evaluation policy acts with.
@@ -452,9 +455,95 @@ fn trace_critics(
     Ok(())
 }
 
+/// Threads an evaluation may use: `RAYON_NUM_THREADS` where set (`gains experiment` gives each
+/// job its share of the CPUs), else every CPU.
+fn eval_threads() -> usize {
+    std::env::var("RAYON_NUM_THREADS")
+        .ok()
+        .and_then(|v| v.parse::<usize>().ok())
+        .filter(|&n| n > 0)
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+}
+
+/// The trials are independent (each episode's reset comes from its index): the deterministic
+/// policy's evaluation splits them over [`eval_threads`] threads, each with its own env, and
+/// puts the episodes back in order, so the report is the sequential one's. An exploring
+/// evaluation (one random stream) and a trace stay sequential.
 fn evaluate_with(
     agent: &Agent,
     setup: &EvalSetup,
+    trace: Option<&mut dyn Write>,
+) -> Result<EvalReport> {
+    if trace.is_some() || setup.mode != Mode::Eval {
+        return evaluate_range(agent, setup, 0..setup.trials, trace);
+    }
+    evaluate_split(agent, setup, eval_threads())
+}
+
+/// The deterministic evaluation over `threads` threads (see [`evaluate_with`]).
+fn evaluate_split(agent: &Agent, setup: &EvalSetup, threads: usize) -> Result<EvalReport> {
+    let threads = threads.min(setup.trials as usize);
+    if threads < 2 {
+        return evaluate_range(agent, setup, 0..setup.trials, None);
+    }
+    let per = setup.trials.div_ceil(threads as u32);
+    let parts: Vec<Result<EvalReport>> = std::thread::scope(|sc| {
+        let handles: Vec<_> = (0..setup.trials)
+            .step_by(per as usize)
+            .map(|from| {
+                let to = (from + per).min(setup.trials);
+                sc.spawn(move || evaluate_range(agent, setup, from..to, None))
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(anyhow::anyhow!("an evaluation thread panicked")))
+            })
+            .collect()
+    });
+    let mut episodes = Vec::with_capacity(setup.trials as usize);
+    let mut starts = Vec::with_capacity(setup.trials as usize);
+    for p in parts {
+        let p = p?;
+        episodes.extend(p.episodes);
+        starts.extend(p.starts);
+    }
+    Ok(summarise(setup.trials, episodes, starts, agent))
+}
+
+/// The report of `episodes` (in trial order) and each one's (Q at the start, return).
+fn summarise(
+    trials: u32,
+    episodes: Vec<EpisodeTrace>,
+    starts: Vec<(f64, f64)>,
+    agent: &Agent,
+) -> EvalReport {
+    let has_critics = !agent.nets().critics.is_empty();
+    let n = f64::from(trials.max(1));
+    let share = |f: fn(&EpisodeTrace) -> bool| episodes.iter().filter(|e| f(e)).count() as f64 / n;
+    // Summed in trial order, however the trials were split.
+    let (q_sum, ret_sum) = starts
+        .iter()
+        .fold((0.0, 0.0), |(q, r), &(a, b)| (q + a, r + b));
+    EvalReport {
+        success_rate: share(|e| e.success),
+        violation_rate: share(|e| e.violation.is_some()),
+        mean_episode_len: episodes.iter().map(|e| f64::from(e.len)).sum::<f64>() / n,
+        trials,
+        q_start: has_critics.then_some(q_sum / n),
+        return_start: ret_sum / n,
+        episodes,
+        starts: Vec::new(),
+    }
+}
+
+/// Trials `range` (their episode indices) in one env, in order.
+fn evaluate_range(
+    agent: &Agent,
+    setup: &EvalSetup,
+    range: std::ops::Range<u32>,
     mut trace: Option<&mut dyn Write>,
 ) -> Result<EvalReport> {
     let mut policy = snapshot_policy(agent, setup.seed, setup.mode)?;
@@ -463,9 +552,11 @@ fn evaluate_with(
     cfg.reward = RewardMode::Sparse;
     cfg.disturb = setup.disturb;
     let mut env = Env::new(cfg)?;
+    env.set_next_episode(u64::from(range.start));
     let mut action = vec![0.0f32; env.spec().action.dim()];
     let mut expert = action.clone();
-    let mut episodes = Vec::with_capacity(setup.trials as usize);
+    let mut episodes = Vec::with_capacity(range.len());
+    let mut starts = Vec::with_capacity(range.len());
     let n_cont = env.spec().action.continuous.len();
     if let Some(w) = trace.as_mut() {
         writeln!(w, "{}", trace_header(env.spec()))?;
@@ -478,8 +569,8 @@ fn evaluate_with(
         setup.task.name()
     );
     let has_critics = !agent.nets().critics.is_empty();
-    let (mut q_sum, mut ret_sum) = (0.0f64, 0.0f64);
-    for episode in 0..setup.trials {
+    for episode in range {
+        let mut q0 = 0.0f64;
         let mut obs = env.reset().to_vec();
         policy.new_episode();
         let (mut max_dense, mut changes, mut last_grip) = (f32::MIN, 0u32, None);
@@ -494,7 +585,7 @@ fn evaluate_with(
                 None
             };
             if first && let Some(r) = pi {
-                q_sum += f64::from(r.q);
+                q0 = f64::from(r.q);
             }
             first = false;
             if let Some(&g) = action.get(n_cont) {
@@ -525,7 +616,7 @@ fn evaluate_with(
             ret += disc * f64::from(o.reward);
             disc *= gamma;
             if o.terminated || o.truncated {
-                ret_sum += ret;
+                starts.push((q0, ret));
                 episodes.push(EpisodeTrace {
                     len: o.step,
                     success: o.success,
@@ -541,17 +632,10 @@ fn evaluate_with(
     if let Some(w) = trace.as_mut() {
         w.flush()?;
     }
-    let n = f64::from(setup.trials.max(1));
-    let share = |f: fn(&EpisodeTrace) -> bool| episodes.iter().filter(|e| f(e)).count() as f64 / n;
-    Ok(EvalReport {
-        success_rate: share(|e| e.success),
-        violation_rate: share(|e| e.violation.is_some()),
-        mean_episode_len: episodes.iter().map(|e| f64::from(e.len)).sum::<f64>() / n,
-        trials: setup.trials,
-        q_start: has_critics.then_some(q_sum / n),
-        return_start: ret_sum / n,
-        episodes,
-    })
+    let n = episodes.len() as u32;
+    let mut r = summarise(n, episodes, starts.clone(), agent);
+    r.starts = starts;
+    Ok(r)
 }
 
 /// The chain's `[run]` configuration for these options (lockstep, the run's own id).
@@ -1122,5 +1206,38 @@ mod tests {
                 "{method:?}: {first:?}"
             );
         }
+    }
+
+    #[test]
+    fn an_evaluation_split_over_threads_is_the_sequential_one() {
+        // A trained-looking policy is not needed: an untrained one already ends its episodes
+        // differently from trial to trial (violations, time-outs, lengths).
+        let cfg = agent_config_for(TaskId::PickCube, Spread::Wide, Method::Gains, 3).unwrap();
+        let agent = Agent::new(&cfg).unwrap();
+        let setup = EvalSetup {
+            task: TaskId::PickCube,
+            spread: Spread::Wide,
+            seed: 11,
+            trials: 7,
+            disturb: false,
+            mode: Mode::Eval,
+        };
+        let one = evaluate_split(&agent, &setup, 1).unwrap();
+        let key = |r: &EvalReport| {
+            r.episodes
+                .iter()
+                .map(|e| (e.len, e.success, e.violation, e.final_dense.to_bits()))
+                .collect::<Vec<_>>()
+        };
+        for threads in [2, 3, 7] {
+            let split = evaluate_split(&agent, &setup, threads).unwrap();
+            assert_eq!(key(&one), key(&split), "{threads} threads");
+            assert_eq!(one.q_start, split.q_start, "{threads} threads");
+            assert_eq!(one.return_start, split.return_start, "{threads} threads");
+            assert_eq!(one.success_rate, split.success_rate);
+        }
+        // The episodes differ from each other: the split could have reordered them.
+        let k = key(&one);
+        assert!(k.iter().any(|e| *e != k[0]), "{k:?}");
     }
 }
