@@ -129,13 +129,7 @@ impl Agent {
         for (g, opt) in groups(self) {
             meta.insert(format!("adam_t.{g}"), opt.t.to_string());
         }
-        let seed: String = self
-            .rng
-            .get_seed()
-            .iter()
-            .map(|b| format!("{b:02x}"))
-            .collect();
-        meta.insert("rng_seed".into(), seed);
+        meta.insert("rng_seed".into(), crate::rngstate::seed_hex(&self.rng));
         meta.insert("rng_word_pos".into(), self.rng.get_word_pos().to_string());
         meta.insert("checksum".into(), format!("{:016x}", checksum(&t)));
 
@@ -253,14 +247,8 @@ impl Agent {
         let am = fetch("adam.alpha.m", &[1])?;
         let av = fetch("adam.alpha.v", &[1])?;
         let seed_hex = get("rng_seed")?;
-        let mut seed = [0u8; 32];
-        if seed_hex.len() != 64 {
-            return Err(err(path, "bad metadata `rng_seed`"));
-        }
-        for (i, s) in seed.iter_mut().enumerate() {
-            *s = u8::from_str_radix(&seed_hex[2 * i..2 * i + 2], 16)
-                .map_err(|_| err(path, "bad metadata `rng_seed`"))?;
-        }
+        let seed = crate::rngstate::parse_seed_hex(seed_hex)
+            .ok_or_else(|| err(path, "bad metadata `rng_seed`"))?;
         let word_pos = get("rng_word_pos")?
             .parse::<u128>()
             .map_err(|_| err(path, "bad metadata `rng_word_pos`"))?;

@@ -95,20 +95,15 @@ impl Learner {
         Ok(Some(self.agent.update(&self.batch)?))
     }
 
-    /// The batch sampler's random state (seed, stream, word position), so a resumed
-    /// in-process run continues the same stream.
-    pub fn sampler_state(&self) -> ([u8; 32], u64, u128) {
-        (
-            self.rng.get_seed(),
-            self.rng.get_stream(),
-            self.rng.get_word_pos(),
-        )
+    /// The batch sampler's random state, so a resumed in-process run continues the same
+    /// stream.
+    pub fn sampler_state(&self) -> crate::rngstate::RngState {
+        crate::rngstate::RngState::of(&self.rng)
     }
 
-    pub fn set_sampler_state(&mut self, (seed, stream, word_pos): ([u8; 32], u64, u128)) {
-        self.rng = ChaCha8Rng::from_seed(seed);
-        self.rng.set_stream(stream);
-        self.rng.set_word_pos(word_pos);
+    /// Restores [`Learner::sampler_state`]; `false` (nothing changed) for a malformed state.
+    pub fn set_sampler_state(&mut self, s: &crate::rngstate::RngState) -> bool {
+        s.restore().map(|r| self.rng = r).is_some()
     }
 
     /// Writes `checkpoints/latest.safetensors` (atomically).

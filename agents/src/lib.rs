@@ -35,6 +35,7 @@ pub mod obsnorm;
 pub mod ops;
 mod pair;
 pub mod policy;
+pub mod rngstate;
 pub mod sac;
 pub mod simd;
 pub mod smalli8;

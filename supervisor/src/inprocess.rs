@@ -510,14 +510,14 @@ fn evaluate_split(agent: &Agent, setup: &EvalSetup, threads: usize) -> Result<Ev
         episodes.extend(p.episodes);
         starts.extend(p.starts);
     }
-    Ok(summarise(setup.trials, episodes, starts, agent))
+    Ok(summarise(setup.trials, episodes, &starts, agent))
 }
 
 /// The report of `episodes` (in trial order) and each one's (Q at the start, return).
 fn summarise(
     trials: u32,
     episodes: Vec<EpisodeTrace>,
-    starts: Vec<(f64, f64)>,
+    starts: &[(f64, f64)],
     agent: &Agent,
 ) -> EvalReport {
     let has_critics = !agent.nets().critics.is_empty();
@@ -633,7 +633,7 @@ fn evaluate_range(
         w.flush()?;
     }
     let n = episodes.len() as u32;
-    let mut r = summarise(n, episodes, starts.clone(), agent);
+    let mut r = summarise(n, episodes, &starts, agent);
     r.starts = starts;
     Ok(r)
 }
@@ -694,8 +694,8 @@ struct ResumePoint {
     curve: Vec<EvalPoint>,
     wall_s: f64,
     buffers: (u64, u64),
-    /// The learner's batch sampler: seed (hex), stream, word position.
-    sampler: (String, u64, String),
+    /// The learner's batch sampler.
+    sampler: agents::rngstate::RngState,
     /// Lengths of [`APPENDED`] at the point.
     files: Vec<u64>,
 }
@@ -705,21 +705,6 @@ fn options_fingerprint(opt: &TrainOptions) -> String {
     o.out = PathBuf::new();
     o.resume = false;
     format!("{o:?}")
-}
-
-fn hex(b: &[u8]) -> String {
-    b.iter().map(|x| format!("{x:02x}")).collect()
-}
-
-fn unhex32(s: &str) -> Option<[u8; 32]> {
-    let mut out = [0u8; 32];
-    if s.len() != 64 {
-        return None;
-    }
-    for (i, o) in out.iter_mut().enumerate() {
-        *o = u8::from_str_radix(s.get(2 * i..2 * i + 2)?, 16).ok()?;
-    }
-    Some(out)
 }
 
 fn read_resume_point(opt: &TrainOptions) -> Result<Option<ResumePoint>> {
@@ -853,13 +838,10 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                 );
             }
             l.buffers.rewind(p.buffers)?;
-            let seed = unhex32(&p.sampler.0).context("resume.json: bad sampler seed")?;
-            let pos: u128 = p
-                .sampler
-                .2
-                .parse()
-                .context("resume.json: bad sampler position")?;
-            l.set_sampler_state((seed, p.sampler.1, pos));
+            anyhow::ensure!(
+                l.set_sampler_state(&p.sampler),
+                "{RESUME}: a malformed sampler state"
+            );
             l
         }
     };
@@ -981,7 +963,6 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                     .actor
                     .offer_weights(&learner::weights_blob(&learner)?, WeightSwap::Step)?;
                 synced = updates;
-                let (seed, stream, pos) = learner.sampler_state();
                 let p = ResumePoint {
                     schema: RESUME_SCHEMA.into(),
                     options: options_fingerprint(opt),
@@ -997,7 +978,7 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                     curve: curve.clone(),
                     wall_s: start.elapsed().as_secs_f64(),
                     buffers: learner.buffers.pushed(),
-                    sampler: (hex(&seed), stream, pos.to_string()),
+                    sampler: learner.sampler_state(),
                     files: file_lens(&opt.out),
                 };
                 let tmp = opt.out.join(format!("{RESUME}.tmp"));
