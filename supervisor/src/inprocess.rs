@@ -258,8 +258,36 @@ pub fn evaluate_run(
     weights: EvalWeights,
     trace: Option<&mut dyn Write>,
 ) -> Result<EvalReport> {
-    let ck = run.join("checkpoints").join("latest.safetensors");
+    let ck = newest_checkpoint(run)?;
     evaluate_checkpoint(run, &ck, trials, seed, disturb, (mode, weights), trace)
+}
+
+/// A run's `checkpoints/latest.safetensors`; for an in-process run still training (or
+/// stopped) that has none yet, the checkpoint of its last resume point, so a long run can
+/// be looked at while it goes on.
+fn newest_checkpoint(run: &Path) -> Result<PathBuf> {
+    let latest = run.join("checkpoints").join("latest.safetensors");
+    let point = run.join(RESUME);
+    if latest.exists() || !point.exists() {
+        return Ok(latest);
+    }
+    #[derive(Deserialize)]
+    struct Named {
+        checkpoint: String,
+        start: Start,
+    }
+    let p: Named = serde_json::from_str(
+        &std::fs::read_to_string(&point).with_context(|| format!("reading {}", point.display()))?,
+    )
+    .with_context(|| format!("{} is damaged", point.display()))?;
+    eprintln!(
+        "gains eval: {} has no latest.safetensors yet; evaluating its last resume point \
+         ({}, at env step {})",
+        run.display(),
+        p.checkpoint,
+        p.start.steps
+    );
+    Ok(run.join("checkpoints").join(p.checkpoint))
 }
 
 /// The learning curve of a run: each `checkpoints/step_<N>.safetensors` snapshot evaluated
