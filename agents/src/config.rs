@@ -7,6 +7,17 @@ use serde::{Deserialize, Serialize};
 use crate::Error;
 pub use crate::nn::Precision;
 
+/// Pessimistic exploration's score of a candidate ([`AgentConfig::explore_score`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ExploreScore {
+    /// `min_m mean(sort(z^m)[..lower])`.
+    #[default]
+    PerCritic,
+    /// `mean(sort(z^1 ++ ... ++ z^M)[..lower_pooled])`.
+    Pooled,
+}
+
 pub use crate::methods::Method;
 
 /// GAINS ablations of the paper's "Ablation Studies" (all `true` = full GAINS).
@@ -151,6 +162,11 @@ pub struct AgentConfig {
     pub tau_th: f32,
     /// Candidate actions N sampled for pessimistic exploration.
     pub candidates: usize,
+    /// How pessimistic exploration scores a candidate: `per-critic` (default) sorts each
+    /// critic's K atoms, averages those with tau <= tau_th and takes the minimum over the
+    /// critics; `pooled` sorts the M*K atoms together and averages those with tau <= tau_th
+    /// (the literal sum over j in {1..M} of Eq. pessimistic exploration).
+    pub explore_score: ExploreScore,
     /// `false` (default): GAINS samples pi until its critics' first update (weights version
     /// 0), since untrained critics have no lower tail to be pessimistic about. `true`: the
     /// best of N from the first decision, as the benchmarks need to time the real decision
@@ -187,6 +203,16 @@ pub struct AgentConfig {
     pub target_entropy: Option<f32>,
     /// Penalty on the discrete critic's reward when the gripper state changes.
     pub gripper_change_penalty: f32,
+    /// `true`: the transition before an intervention ends the agent's episode in every
+    /// Bellman target (no bootstrap past the takeover), so what the operator achieves after
+    /// taking over is not part of the value of the action that summoned them. `false`
+    /// (default, the paper's Eq. tqc_Q, which masks only terminal states): the operator's
+    /// help is bootstrapped into it. Not in the paper.
+    pub intervention_ends_episode: bool,
+    /// Weight of Q-filtered behaviour cloning in the SAC actor's loss (0, the default: none,
+    /// as in the paper): pi's action is pulled toward the operator's on intervention and
+    /// demonstration rows where the critics rate the operator's action higher.
+    pub q_filter_bc: f32,
     /// Exploration of the discrete action: with this probability a uniformly random one
     /// instead of the Double-DQN argmax, which alone never tries an action it rates lower
     /// (HIL-SERL leans on interventions for that). Not in the paper's table.
@@ -233,6 +259,7 @@ impl Default for AgentConfig {
             success_reward: 10.0,
             tau_th: 0.5,
             candidates: 16,
+            explore_score: ExploreScore::PerCritic,
             pessimistic_untrained: false,
             actor_every: 1,
             explore_precision: Precision::Int8,
@@ -244,6 +271,8 @@ impl Default for AgentConfig {
             init_temperature: 1.0,
             target_entropy: None,
             gripper_change_penalty: 0.05,
+            intervention_ends_episode: false,
+            q_filter_bc: 0.0,
             gripper_epsilon: 0.1,
             gripper_explore_hold: 1,
             gripper_margin: 0.0,
@@ -387,6 +416,9 @@ impl AgentConfig {
         {
             return bad("obs_shift and obs_scale must both be empty or obs_dim finite values");
         }
+        if !(self.q_filter_bc.is_finite() && self.q_filter_bc >= 0.0) {
+            return bad("q_filter_bc must be a finite weight >= 0");
+        }
         if self.gripper_explore_hold == 0 {
             return bad("gripper_explore_hold must be at least 1");
         }
@@ -404,12 +436,21 @@ impl AgentConfig {
 
     /// Number of atoms with tau_j <= tau_th, tau_j = (j - 0.5) / K (at least one).
     pub fn lower_tail_atoms(&self) -> usize {
-        let k = self.atoms();
-        let n = (0..k)
-            .filter(|&j| (j as f32 + 0.5) / k as f32 <= self.tau_th + 1e-6)
-            .count();
-        n.max(1)
+        lower_count(self.atoms(), self.tau_th)
     }
+
+    /// Atoms with tau <= tau_th among the M*K pooled ones (`ExploreScore::Pooled`).
+    pub fn pooled_lower_tail_atoms(&self) -> usize {
+        lower_count(self.critics * self.atoms(), self.tau_th)
+    }
+}
+
+/// Atoms of `k` (taus `(j + 0.5) / k`) with tau <= tau_th; at least one.
+fn lower_count(k: usize, tau_th: f32) -> usize {
+    let n = (0..k)
+        .filter(|&j| (j as f32 + 0.5) / k as f32 <= tau_th + 1e-6)
+        .count();
+    n.max(1)
 }
 
 #[cfg(test)]

@@ -47,7 +47,7 @@ use std::path::PathBuf;
 
 pub use blob::PolicyWeights;
 pub use buffer::{Batch, ReplayBuffers, Transition, flags};
-pub use config::{AgentConfig, Method};
+pub use config::{AgentConfig, ExploreScore, Method};
 pub use learner::Learner;
 pub use policy::{Decision, Mode, Policy};
 pub use sac::{Agent, Algorithm, Counters, CriticReadout, UpdateStats};

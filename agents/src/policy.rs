@@ -8,7 +8,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::Error;
 use crate::blob::{FlatHeader, PolicyWeights};
-use crate::config::AgentConfig;
+use crate::config::{AgentConfig, ExploreScore};
 use crate::nn::{HiddenCopy, MlpWeights, Precision, Scratch, normal_fill};
 use crate::ops;
 
@@ -47,6 +47,9 @@ pub struct Policy {
     candidates: usize,
     atoms: usize,
     lower: usize,
+    /// `ExploreScore::Pooled`: the lower-tail count among the M*K atoms, and each
+    /// candidate's atoms of all critics side by side ([n][M*K]).
+    pooled: Option<(usize, Vec<f32>)>,
     selection: Selection,
     /// Pessimistic selection waits for the first update (weights version > 0).
     sample_untrained: bool,
@@ -134,6 +137,12 @@ impl Policy {
             candidates: n,
             atoms: cfg.atoms(),
             lower: cfg.lower_tail_atoms(),
+            pooled: (cfg.explore_score == ExploreScore::Pooled).then(|| {
+                (
+                    cfg.pooled_lower_tail_atoms(),
+                    vec![0.0; n * m * cfg.atoms()],
+                )
+            }),
             selection,
             sample_untrained: !cfg.pessimistic_untrained,
             rng: ChaCha8Rng::seed_from_u64(seed),
@@ -154,7 +163,7 @@ impl Policy {
             grip_margin: cfg.gripper_margin,
             last_grip: None,
             critics_hidden: vec![HiddenCopy::F32; m],
-            lanes: vec![[0.0; 16]; cfg.atoms()],
+            lanes: vec![[0.0; 16]; m.max(1) * cfg.atoms()],
             actor_hidden: HiddenCopy::F32,
             grip_hidden: HiddenCopy::F32,
             precision: cfg.explore_precision(),
@@ -424,23 +433,42 @@ impl Policy {
         Ok(gripper)
     }
 
-    /// `score[c] = min_m mean(sort(z^m(s, a_c))[..lower])`.
+    /// `score[c] = min_m mean(sort(z^m(s, a_c))[..lower])`, or with `ExploreScore::Pooled`
+    /// `mean(sort(z^1 ++ ... ++ z^M)[..lower_pooled])`.
     fn score_candidates(&mut self, n: usize) {
         let k = self.atoms;
         self.score[..n].fill(f32::INFINITY);
-        for ((c, z), h) in self
+        let mk = k * self.w.critics.len();
+        for (m, ((c, z), h)) in self
             .w
             .critics
             .iter()
             .zip(&mut self.z)
             .zip(&self.critics_hidden)
+            .enumerate()
         {
             // Every candidate row starts with the same observation.
             c.forward_with(&self.x, n, &mut self.scratch, z, h, self.obs_dim);
+            match &mut self.pooled {
+                None => lower_tail_min(
+                    &z[..n * k],
+                    k,
+                    self.lower,
+                    &mut self.lanes,
+                    &mut self.score[..n],
+                ),
+                Some((_, all)) => {
+                    for (row, atoms) in all.chunks_exact_mut(mk).zip(z.chunks_exact(k)).take(n) {
+                        row[m * k..(m + 1) * k].copy_from_slice(atoms);
+                    }
+                }
+            }
+        }
+        if let Some((lower, all)) = &self.pooled {
             lower_tail_min(
-                &z[..n * k],
-                k,
-                self.lower,
+                &all[..n * mk],
+                mk,
+                *lower,
                 &mut self.lanes,
                 &mut self.score[..n],
             );
@@ -488,6 +516,9 @@ impl Policy {
             self.score.resize(n, 0.0);
             for z in &mut self.z {
                 z.resize(n * self.atoms, 0.0);
+            }
+            if let Some((_, all)) = &mut self.pooled {
+                all.resize(n * self.atoms * self.w.critics.len(), 0.0);
             }
         }
         let mut nobs = std::mem::take(&mut self.nobs);

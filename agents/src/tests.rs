@@ -187,6 +187,107 @@ fn critic_target_uses_the_target_networks() {
 }
 
 #[test]
+fn intervention_ends_episode_stops_the_bootstrap_at_the_takeover_only() {
+    // y's change when every target atom shifts by +100: gamma 100 where the target
+    // bootstraps, 0 where it does not.
+    let shift = |cfg: &AgentConfig| {
+        let mut agent = Agent::new(cfg).unwrap();
+        let bt = agent.tensors(&batch(cfg, 4)).unwrap();
+        let rng0 = agent.rng.clone();
+        let y = |agent: &mut Agent| {
+            agent.rng = rng0.clone();
+            let y = agent.critic_target(&bt).unwrap();
+            y.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        };
+        let y0 = y(&mut agent);
+        for t in &agent.nets.critics_t {
+            shift_out_bias(t, 100.0);
+        }
+        let y1 = y(&mut agent);
+        let keep = cfg.kept_atoms();
+        let flags = bt.flags.clone();
+        let done = batch(cfg, 4).done;
+        (0..flags.len())
+            .map(|r| (flags[r], done[r], y1[r * keep] - y0[r * keep]))
+            .collect::<Vec<_>>()
+    };
+    let off = small(Method::Gains);
+    let on = AgentConfig {
+        intervention_ends_episode: true,
+        ..off.clone()
+    };
+    let g = off.gamma * 100.0;
+    let (mut cut, mut kept) = (0, 0);
+    for ((f, d, a), (_, _, b)) in shift(&off).into_iter().zip(shift(&on)) {
+        let bootstraps = d == 0.0;
+        assert!(
+            (a - if bootstraps { g } else { 0.0 }).abs() < 1e-3,
+            "off: {a}"
+        );
+        let pre = f & flags::PRE_INTERVENTION != 0;
+        let want = if bootstraps && !pre { g } else { 0.0 };
+        assert!((b - want).abs() < 1e-3, "on, flags {f}: {b} (want {want})");
+        cut += (bootstraps && pre) as usize;
+        kept += (bootstraps && !pre) as usize;
+    }
+    assert!(cut > 0 && kept > 0, "the batch must hold both kinds of row");
+}
+
+#[test]
+fn q_filter_bc_pulls_only_operator_rows_the_critics_prefer() {
+    let base = small(Method::Gains);
+    let loss = |w: f32, fl: u32| {
+        let cfg = AgentConfig {
+            q_filter_bc: w,
+            ..base.clone()
+        };
+        let mut agent = Agent::new(&cfg).unwrap();
+        let mut b = batch(&cfg, 5);
+        b.flags.iter_mut().for_each(|f| *f = fl);
+        let bt = agent.tensors(&b).unwrap();
+        let (a_pi, lp) = agent.sample_actions(&bt.s).unwrap();
+        let l = agent.actor_objective(&bt, &a_pi, &lp).unwrap();
+        // The term by hand: rows whose stored action the critics rate above pi's sample.
+        let q_pi = agent
+            .q_actor(&bt.s, &a_pi)
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let q_a = agent
+            .q_actor(&bt.s, &bt.a)
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let (ap, a) = (
+            a_pi.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            bt.a.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        );
+        let k = cfg.act_dim;
+        let (mut term, mut rows) = (0.0f32, 0);
+        for i in 0..bt.b {
+            if q_a[i] > q_pi[i] {
+                rows += 1;
+                term += (0..k)
+                    .map(|j| (ap[i * k + j] - a[i * k + j]).powi(2))
+                    .sum::<f32>();
+            }
+        }
+        (l.to_scalar::<f32>().unwrap(), term / bt.b as f32, rows)
+    };
+    let (plain, _, _) = loss(0.0, flags::INTERVENTION);
+    let (rollout, _, _) = loss(2.0, 0);
+    assert_eq!(plain, rollout, "no pull on the policy's own rows");
+    let (pulled, term, rows) = loss(2.0, flags::INTERVENTION);
+    assert!(rows > 0 && rows < base.batch_size, "{rows} rows preferred");
+    assert!(
+        (pulled - plain - 2.0 * term).abs() < 1e-4,
+        "{pulled} - {plain} vs 2 x {term}"
+    );
+    let (demo, _, _) = loss(2.0, flags::DEMO);
+    assert_eq!(demo, pulled, "demonstrations count as the operator's");
+}
+
+#[test]
 fn double_dqn_uses_the_online_argmax_and_the_target_value() {
     // Online prefers action 1; target values action 1 at -3 (and action 0 at 10).
     let y = double_dqn_targets(
@@ -295,6 +396,83 @@ fn pessimistic_score_prefers_the_better_lower_tail() {
         .max_by(|&i, &j| scores[i].total_cmp(&scores[j]))
         .unwrap();
     assert_eq!(picked, want, "scores {scores:?}");
+}
+
+/// `explore_score = "pooled"`: the policy's scores and the critic readout equal the mean of
+/// the lowest atoms of the M*K pooled ones (tau over the pool), computed here from the candle
+/// critics; the per-critic rule gives other scores on the same networks.
+#[test]
+fn pooled_pessimistic_score_sorts_all_critics_atoms_together() {
+    let cfg = AgentConfig {
+        explore_score: crate::ExploreScore::Pooled,
+        explore_precision: crate::nn::Precision::F32,
+        tau_th: 0.7,
+        ..small(Method::Gains)
+    };
+    let mk = cfg.critics * cfg.atoms();
+    let lower = cfg.pooled_lower_tail_atoms();
+    assert_eq!(
+        lower,
+        (0..mk)
+            .filter(|&j| (j as f32 + 0.5) / mk as f32 <= 0.7)
+            .count()
+    );
+    let mut agent = Agent::new(&cfg).unwrap();
+    agent.update(&batch(&cfg, 6)).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let mut obs = vec![0.0f32; cfg.obs_dim];
+    normal_fill(&mut rng, &mut obs);
+    let n = 19; // past one 16-lane block
+    let acts: Vec<f32> = (0..n * cfg.act_dim)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let s = Tensor::from_vec(obs.repeat(n), (n, cfg.obs_dim), &Device::Cpu).unwrap();
+    let a = Tensor::from_vec(acts.clone(), (n, cfg.act_dim), &Device::Cpu).unwrap();
+    let x = Tensor::cat(&[&s, &a], 1).unwrap();
+    let mut pools = vec![Vec::new(); n];
+    for c in &agent.nets.critics {
+        for (p, row) in pools
+            .iter_mut()
+            .zip(c.forward(&x).unwrap().to_vec2::<f32>().unwrap())
+        {
+            p.extend(row);
+        }
+    }
+    let want: Vec<f32> = pools
+        .iter()
+        .map(|p| {
+            let mut v = p.clone();
+            v.sort_by(f32::total_cmp);
+            v[..lower].iter().sum::<f32>() / lower as f32
+        })
+        .collect();
+    let got = agent
+        .policy()
+        .unwrap()
+        .score_among(&obs, &acts)
+        .unwrap()
+        .to_vec();
+    for (g, w) in got.iter().zip(&want) {
+        assert!(
+            (g - w).abs() < 1e-3 * w.abs().max(1.0),
+            "got {got:?} want {want:?}"
+        );
+    }
+    let readout = agent.critic_readout(&obs, &acts[..cfg.act_dim]).unwrap();
+    assert!((readout.lower_tail - want[0]).abs() < 1e-3 * want[0].abs().max(1.0));
+    // The same networks scored per critic differ.
+    let per = AgentConfig {
+        explore_score: crate::ExploreScore::PerCritic,
+        ..cfg.clone()
+    };
+    let mut per_policy = crate::Policy::new(&per, agent.weights().unwrap(), 0).unwrap();
+    let per_scores = per_policy.score_among(&obs, &acts).unwrap();
+    assert!(
+        per_scores
+            .iter()
+            .zip(&want)
+            .any(|(p, w)| (p - w).abs() > 1e-4)
+    );
 }
 
 #[test]
@@ -981,11 +1159,23 @@ fn discrete_action_explores_epsilon_greedily_and_evaluates_greedily() {
 /// summation order: losses, every network (targets included), Adam state and temperature.
 #[test]
 fn split_update_matches_the_serial_update() {
-    for method in [Method::Gains, Method::HilSerl, Method::Rlif] {
-        let cfg = AgentConfig {
-            batch_size: 37, // odd: unequal halves
-            ..small(method)
-        };
+    let odd = |method| AgentConfig {
+        batch_size: 37, // odd: unequal halves
+        ..small(method)
+    };
+    let both_options = AgentConfig {
+        q_filter_bc: 1.0,
+        intervention_ends_episode: true,
+        ..odd(Method::Gains)
+    };
+    let cfgs = [
+        odd(Method::Gains),
+        odd(Method::HilSerl),
+        odd(Method::Rlif),
+        both_options,
+    ];
+    for cfg in cfgs {
+        let method = cfg.method;
         let mut serial = Agent::new(&cfg).unwrap();
         serial.force_serial = true;
         let mut split = Agent::new(&cfg).unwrap();
@@ -1001,6 +1191,7 @@ fn split_update_matches_the_serial_update() {
                 ("actor loss", s0.actor_loss, s1.actor_loss),
                 ("alpha", s0.alpha, s1.alpha),
                 ("log pi", s0.log_pi, s1.log_pi),
+                ("target mean", s0.target_mean, s1.target_mean),
             ] {
                 assert!(close(x, y), "{method:?} step {step} {what}: {x} vs {y}");
             }

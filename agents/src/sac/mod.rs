@@ -36,7 +36,7 @@ pub use steps::BatchTensors;
 use crate::Error;
 use crate::blob::{FlatHeader, PolicyWeights};
 use crate::buffer::Batch;
-use crate::config::AgentConfig;
+use crate::config::{AgentConfig, ExploreScore};
 use crate::nn::Mlp;
 use crate::ops::{self, Moments};
 use crate::policy::{Decision, Mode, Policy, lower_tail_min};
@@ -71,7 +71,8 @@ pub struct Counters {
 pub struct CriticReadout {
     /// The actor's Q: `min_m mean_k z_k^m`.
     pub q: f32,
-    /// Pessimistic exploration's score: `min_m` of the mean of the atoms with tau <= tau_th.
+    /// Pessimistic exploration's score: `min_m` of the mean of the atoms with tau <= tau_th
+    /// (`explore_score = "pooled"`: the mean of the pooled atoms with tau <= tau_th).
     pub lower_tail: f32,
     /// The critics' average, `(1/M) sum_m mean_k z_k^m`.
     pub mean: f32,
@@ -377,10 +378,22 @@ impl Agent {
             q = q.min(m);
             sum += m;
             // The policy's own score (one candidate row).
+            if self.cfg.explore_score == ExploreScore::PerCritic {
+                lower_tail_min(
+                    c,
+                    k,
+                    self.cfg.lower_tail_atoms(),
+                    &mut lanes,
+                    std::slice::from_mut(&mut lo),
+                );
+            }
+        }
+        if self.cfg.explore_score == ExploreScore::Pooled {
+            let pooled = self.cfg.pooled_lower_tail_atoms();
             lower_tail_min(
-                c,
-                k,
-                self.cfg.lower_tail_atoms(),
+                &z,
+                z.len(),
+                pooled,
                 &mut lanes,
                 std::slice::from_mut(&mut lo),
             );

@@ -32,6 +32,8 @@ type AdamJob<'a> = (
 /// What [`Agent::half_critics`] hands to the rest of a split update.
 struct HalfCritics {
     critic_loss: f32,
+    /// Mean of the half's Bellman targets, weighted by its share of the rows.
+    target_mean: f32,
     critic_grads: GradStore,
     gripper_loss: f32,
     grip_grads: Option<GradStore>,
@@ -66,6 +68,7 @@ impl Agent {
         let mut st = UpdateStats {
             critic_loss: c0.critic_loss + c1.critic_loss,
             gripper_loss: c0.gripper_loss + c1.gripper_loss,
+            target_mean: c0.target_mean + c1.target_mean,
             ..Default::default()
         };
         // Adam on the critics and the gripper critic, then their Polyak steps (the targets
@@ -140,6 +143,7 @@ impl Agent {
         let bt = &h.bt;
         let (a2, lp2) = self.sample_with(&bt.s2, &h.eps2)?;
         let y = self.critic_target_from(bt, &a2, &lp2)?;
+        let target_mean = y.mean_all()?.to_scalar::<f32>()? * h.frac as f32;
         let closs = (self.critic_loss(bt, &y)? * h.frac)?;
         let critic_loss = closs.to_scalar::<f32>()?;
         let critic_grads = closs.backward()?;
@@ -152,6 +156,7 @@ impl Agent {
         };
         Ok(HalfCritics {
             critic_loss,
+            target_mean,
             critic_grads,
             gripper_loss,
             grip_grads,
@@ -163,8 +168,7 @@ impl Agent {
         // The actor's sample here, not beside the critic gradients: a critic-only update
         // (`actor_every`) never needs it.
         let (a_pi, lp) = self.sample_with(&h.bt.s, &h.eps)?;
-        let q = self.q_actor(&h.bt.s, &a_pi)?;
-        let loss = ((((&lp * self.alpha() as f64)? - q)?.mean_all()?) * h.frac)?;
+        let loss = (self.actor_objective(&h.bt, &a_pi, &lp)? * h.frac)?;
         Ok((
             loss.backward()?,
             loss.to_scalar::<f32>()?,

@@ -110,7 +110,23 @@ impl Agent {
             s2: Tensor::from_vec(norm(&batch.next_obs), (b, o), &dev)?,
             r,
             r_grip,
-            done: batch.done.clone(),
+            // `intervention_ends_episode`: the takeover is a terminal state for the agent.
+            done: if self.cfg.intervention_ends_episode {
+                batch
+                    .done
+                    .iter()
+                    .zip(&batch.flags)
+                    .map(|(&d, &f)| {
+                        if f & flags::PRE_INTERVENTION != 0 {
+                            1.0
+                        } else {
+                            d
+                        }
+                    })
+                    .collect()
+            } else {
+                batch.done.clone()
+            },
             grip: batch.gripper.clone(),
             flags: batch.flags.clone(),
         })
@@ -254,9 +270,52 @@ impl Agent {
     /// the batch's log pi (detached) for the temperature step.
     pub fn sac_actor_loss(&mut self, bt: &BatchTensors) -> Result<(Tensor, Vec<f32>), Error> {
         let (a_pi, lp) = self.sample_actions(&bt.s)?;
-        let q = self.q_actor(&bt.s, &a_pi)?;
-        let loss = ((&lp * self.alpha() as f64)? - q)?.mean_all()?;
+        let loss = self.actor_objective(bt, &a_pi, &lp)?;
         Ok((loss, lp.to_vec1::<f32>()?))
+    }
+
+    /// The SAC actor's loss for sampled `a_pi` with `log pi` `lp`: Eq. actor loss, plus the
+    /// Q-filtered behaviour cloning term when `q_filter_bc > 0`.
+    pub(crate) fn actor_objective(
+        &self,
+        bt: &BatchTensors,
+        a_pi: &Tensor,
+        lp: &Tensor,
+    ) -> Result<Tensor, Error> {
+        let q = self.q_actor(&bt.s, a_pi)?;
+        let bc = self.q_filter_bc(bt, a_pi, &q)?;
+        let loss = ((lp * self.alpha() as f64)? - q)?.mean_all()?;
+        Ok(match bc {
+            Some(bc) => (loss + bc)?,
+            None => loss,
+        })
+    }
+
+    /// Q-filtered behaviour cloning (Nair et al. 2018, "Overcoming Exploration in RL with
+    /// Demonstrations"; not in the GAINS paper): on the operator's rows (intervention or
+    /// demonstration) where the critics rate the operator's action above pi's sample,
+    /// `q_filter_bc * |a_pi - a|^2`, averaged over the batch. The SAC actor follows its
+    /// critics' gradient only locally; this lets it reach an operator's action the critics
+    /// prefer but that lies across a valley of Q (hovering against lifting to travel).
+    fn q_filter_bc(
+        &self,
+        bt: &BatchTensors,
+        a_pi: &Tensor,
+        q_pi: &Tensor,
+    ) -> Result<Option<Tensor>, Error> {
+        let w = self.cfg.q_filter_bc;
+        if w <= 0.0 {
+            return Ok(None);
+        }
+        let q_data = self.q_actor(&bt.s, &bt.a)?.to_vec1::<f32>()?;
+        let q_pi = q_pi.detach().to_vec1::<f32>()?;
+        let operator = flags::INTERVENTION | flags::DEMO;
+        let mask: Vec<f32> = (0..bt.b)
+            .map(|i| (bt.flags[i] & operator != 0 && q_data[i] > q_pi[i]) as u32 as f32)
+            .collect();
+        let mask = Tensor::from_vec(mask, (bt.b, 1), &Device::Cpu)?;
+        let d = (a_pi - &bt.a)?.sqr()?.broadcast_mul(&mask)?.sum_all()?;
+        Ok(Some((d * (f64::from(w) / bt.b as f64))?))
     }
 
     /// SAC's temperature loss `-log alpha (log pi + target_entropy)`: its gradient wrt
