@@ -290,7 +290,8 @@ impl Policy {
 
     /// Explore: GAINS samples N candidates from pi, scores each by the mean of its sorted
     /// atoms with tau_j <= tau_th (min over critics) and executes the best (Eq. pessimistic
-    /// exploration); IBRL and the other baselines as in [`Selection`]. Eval: `tanh(mu)`.
+    /// exploration); IBRL and the other baselines as in [`Selection`]. Eval: `tanh(mu)`, for
+    /// IBRL the better of it and the BC action by the critics.
     /// The gripper action is the discrete critic's argmax.
     pub fn act(&mut self, obs: &[f32], mode: Mode) -> Result<Decision, Error> {
         let mut action = vec![0.0; self.act_dim];
@@ -378,6 +379,9 @@ impl Policy {
             for (d, m) in action.iter_mut().zip(&self.head[..a]) {
                 *d = m.tanh();
             }
+            if self.selection == Selection::Ibrl {
+                self.ibrl_eval_choice(obs, action)?;
+            }
             return Ok(gripper);
         }
         let n = self.candidates;
@@ -431,6 +435,29 @@ impl Policy {
         let best = argmax(&self.score[..n]);
         action.copy_from_slice(&self.x[best * oa + o..(best + 1) * oa]);
         Ok(gripper)
+    }
+
+    /// IBRL evaluates with its own choice too (Hu et al. 2023): the RL actor's `tanh(mu)`
+    /// (in `action`) or the BC policy's action, whichever the critics rate higher.
+    fn ibrl_eval_choice(&mut self, obs: &[f32], action: &mut [f32]) -> Result<(), Error> {
+        let (o, a) = (self.obs_dim, self.act_dim);
+        let oa = o + a;
+        let bc = self
+            .w
+            .bc
+            .as_ref()
+            .ok_or_else(|| Error::Config("IBRL policy without BC weights".into()))?;
+        let (rl, bc_row) = self.x[..2 * oa].split_at_mut(oa);
+        rl[..o].copy_from_slice(obs);
+        rl[o..].copy_from_slice(action);
+        bc_row[..o].copy_from_slice(obs);
+        bc.forward(obs, 1, &mut self.scratch, &mut bc_row[o..]);
+        bc_row[o..].iter_mut().for_each(|v| *v = v.tanh());
+        self.score_candidates(2);
+        if self.score[1] > self.score[0] {
+            action.copy_from_slice(&self.x[oa + o..2 * oa]);
+        }
+        Ok(())
     }
 
     /// `score[c] = min_m mean(sort(z^m(s, a_c))[..lower])`, or with `ExploreScore::Pooled`

@@ -909,6 +909,50 @@ fn policy_weights_round_trip_through_a_flat_slice() {
     );
 }
 
+#[test]
+fn ibrl_evaluates_with_the_better_of_its_rl_and_bc_actions() {
+    let cfg = AgentConfig {
+        explore_precision: crate::nn::Precision::F32,
+        policy_average: 0.0,
+        ..small(Method::Ibrl)
+    };
+    let mut agent = Agent::new(&cfg).unwrap();
+    agent.update(&batch(&cfg, 31)).unwrap();
+    let mut p = crate::Policy::new(&cfg, agent.weights().unwrap(), 1).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let (o, a) = (cfg.obs_dim, cfg.act_dim);
+    let mut picks = [0, 0];
+    for _ in 0..32 {
+        let mut obs = vec![0.0f32; o];
+        normal_fill(&mut rng, &mut obs);
+        let s = Tensor::from_slice(&obs, (1, o), &Device::Cpu).unwrap();
+        let tanh_of = |t: Tensor| t.narrow(1, 0, a).unwrap().tanh().unwrap();
+        let rl = tanh_of(agent.nets.actor.forward(&s).unwrap());
+        let bc = tanh_of(agent.nets.bc.as_ref().unwrap().forward(&s).unwrap());
+        let q = |x: &Tensor| agent.q_min(&s, x).unwrap().to_vec1::<f32>().unwrap()[0];
+        let (q_rl, q_bc) = (q(&rl), q(&bc));
+        let got = p.act(&obs, Mode::Eval).unwrap().action;
+        let want = if q_bc > q_rl { &bc } else { &rl };
+        let want = want.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        if (q_bc - q_rl).abs() > 1e-3 {
+            let worst = got
+                .iter()
+                .zip(&want)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0, f32::max);
+            assert!(
+                worst < 1e-4,
+                "Q rl {q_rl} bc {q_bc}: got {got:?}, want {want:?}"
+            );
+            picks[(q_bc > q_rl) as usize] += 1;
+        }
+    }
+    assert!(
+        picks[0] > 0 && picks[1] > 0,
+        "both actions must be picked somewhere: {picks:?}"
+    );
+}
+
 /// Pessimistic exploration on a hand-built critic: one atom set per sign of the action,
 /// `risky` (higher mean, bad lower tail) for a > 0 and `safe` for a < 0. With tau_th = 0.5
 /// the policy must pick the safe candidate; with tau_th = 1 (plain mean) the risky one.
