@@ -280,6 +280,67 @@ impl MmapRing {
     }
 }
 
+/// Every record of a ring file written by [`MmapRing`], oldest first, read without mapping
+/// or changing it (demonstrations: `gains demos`). The header must name `obs_dim` and
+/// `act_dim`, and the file must be whole.
+pub fn read_ring(path: &Path, obs_dim: usize, act_dim: usize) -> Result<Batch, Error> {
+    let bytes = std::fs::read(path).map_err(|e| Error::Io {
+        path: path.to_path_buf(),
+        source: e,
+    })?;
+    let bad = |msg: String| Error::Buffer {
+        path: path.to_path_buf(),
+        msg,
+    };
+    if bytes.len() < HEADER_BYTES {
+        return Err(bad(format!(
+            "file is {} bytes, shorter than its header",
+            bytes.len()
+        )));
+    }
+    let h: Header = bytemuck::pod_read_unaligned(&bytes[..HEADER_BYTES]);
+    if h.magic != MAGIC {
+        return Err(bad("not a GAINS replay buffer (bad magic)".into()));
+    }
+    if (h.obs_dim as usize, h.act_dim as usize) != (obs_dim, act_dim) {
+        return Err(bad(format!(
+            "made for obs {} act {}, expected obs {obs_dim} act {act_dim}",
+            h.obs_dim, h.act_dim
+        )));
+    }
+    let words = MmapRing::words(obs_dim, act_dim);
+    let capacity = h.capacity as usize;
+    let want = HEADER_BYTES + capacity * words * 4;
+    if bytes.len() != want {
+        return Err(bad(format!(
+            "file is {} bytes, expected {want} (truncated?)",
+            bytes.len()
+        )));
+    }
+    let n = (h.pushed as usize).min(capacity);
+    let start = (h.pushed as usize).saturating_sub(capacity);
+    let body: Vec<u32> = bytes[HEADER_BYTES..]
+        .chunks_exact(4)
+        .map(|c| u32::from_ne_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    let mut batch = Batch::default();
+    for i in 0..n {
+        let slot = (start + i) % capacity;
+        let r = &body[slot * words..(slot + 1) * words];
+        let f: Vec<f32> = r[HEAD_WORDS..].iter().map(|&w| f32::from_bits(w)).collect();
+        batch.push(&Transition {
+            obs: &f[..obs_dim],
+            action: &f[obs_dim..obs_dim + act_dim],
+            gripper: r[2],
+            reward: f32::from_bits(r[0]),
+            done: f32::from_bits(r[1]) != 0.0,
+            next_obs: &f[obs_dim + act_dim..],
+            flags: r[3],
+        });
+    }
+    Ok(batch)
+}
+
 /// A training batch in row-major `Vec`s, reused between updates.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Batch {
@@ -309,6 +370,21 @@ impl Batch {
         self.done.clear();
         self.gripper.clear();
         self.flags.clear();
+    }
+
+    /// Row `i` as a transition.
+    pub fn row(&self, i: usize) -> Transition<'_> {
+        let n = self.len();
+        let (o, a) = (self.obs.len() / n.max(1), self.act.len() / n.max(1));
+        Transition {
+            obs: &self.obs[i * o..(i + 1) * o],
+            action: &self.act[i * a..(i + 1) * a],
+            gripper: self.gripper[i],
+            reward: self.reward[i],
+            done: self.done[i] != 0.0,
+            next_obs: &self.next_obs[i * o..(i + 1) * o],
+            flags: self.flags[i],
+        }
     }
 
     pub fn push(&mut self, t: &Transition) {
@@ -388,6 +464,27 @@ impl ReplayBuffers {
         self.online.push(t)?;
         if t.flags & (flags::INTERVENTION | flags::DEMO) != 0 {
             self.intervention.push(t)?;
+        }
+        Ok(())
+    }
+
+    /// Fills `batch` with `size` transitions from the intervention buffer alone (IBRL's BC
+    /// pre-training on demonstrations).
+    pub fn sample_intervention(
+        &self,
+        rng: &mut impl Rng,
+        size: usize,
+        batch: &mut Batch,
+    ) -> Result<(), Error> {
+        if self.intervention.is_empty() {
+            return Err(Error::Input(
+                "cannot sample from an empty intervention buffer".into(),
+            ));
+        }
+        batch.clear();
+        for _ in 0..size {
+            let i = rng.random_range(0..self.intervention.len());
+            self.intervention.copy_into(i, batch);
         }
         Ok(())
     }

@@ -72,6 +72,42 @@ impl Learner {
         Ok(())
     }
 
+    /// Puts demonstrations (`gains demos`) into the intervention buffer of a run that has not
+    /// stored a transition yet; `false` (nothing changed) for one that has, whose buffers
+    /// already hold them. With the online buffer empty the intervention buffer can hold
+    /// only demonstrations, so a fill that a crash cut short is started over.
+    pub fn prefill(&mut self, records: &Batch) -> Result<bool, Error> {
+        let n = records.len() as u64;
+        let (online, held) = self.buffers.pushed();
+        if online > 0 || held == n {
+            return Ok(false);
+        }
+        self.buffers.intervention.rewind(0)?;
+        for i in 0..records.len() {
+            self.buffers.intervention.push(&records.row(i))?;
+        }
+        Ok(true)
+    }
+
+    /// IBRL's BC pre-training on the intervention buffer alone (the demonstrations, before
+    /// the first environment step): the `ibrl.bc_pretrain_steps` it has not done yet, so
+    /// [`Learner::train_step`] goes straight to RL updates. `on_step` gets the BC update
+    /// count and loss after each (a process keeps its heartbeat going). Returns the updates
+    /// done; 0 for a method that does not pre-train or an empty intervention buffer.
+    pub fn pretrain_bc(&mut self, mut on_step: impl FnMut(u64, f32)) -> Result<u64, Error> {
+        let cfg = self.agent.config();
+        let (steps, size) = (cfg.method.algorithm().pretrain_steps(cfg), cfg.batch_size);
+        let mut done = 0;
+        while !self.buffers.intervention.is_empty() && self.agent.counters().bc_updates < steps {
+            self.buffers
+                .sample_intervention(&mut self.rng, size, &mut self.batch)?;
+            let loss = self.agent.bc_update(&self.batch)?;
+            done += 1;
+            on_step(self.agent.counters().bc_updates, loss);
+        }
+        Ok(done)
+    }
+
     /// One update on a fresh 50/50 batch, or `None` while the buffers are too small. IBRL
     /// first spends `ibrl.bc_pretrain_steps` steps cloning its BC policy (stats are then the
     /// default but for `actor_loss`, which holds the BC loss).
@@ -192,6 +228,50 @@ mod tests {
             (li.agent.counters().bc_updates, li.agent.counters().updates),
             (3, 2)
         );
+        // With demonstrations, the pre-training happens on them alone, before any env step.
+        let dir3 = tempfile::tempdir().unwrap();
+        let mut ld = Learner::open(dir3.path(), &ibrl).unwrap();
+        let mut demos = Batch::default();
+        for i in 0..10 {
+            demos.push(&Transition {
+                obs: &obs,
+                action: &[0.3; 6],
+                gripper: 1,
+                reward: if i == 9 { 10.0 } else { 0.0 },
+                done: i == 9,
+                next_obs: &obs,
+                flags: crate::flags::DEMO | crate::flags::INTERVENTION,
+            });
+        }
+        assert!(ld.prefill(&demos).unwrap());
+        assert!(!ld.prefill(&demos).unwrap(), "filled twice");
+        assert_eq!(ld.buffers.pushed(), (0, 10));
+        let mut seen = Vec::new();
+        assert_eq!(ld.pretrain_bc(|u, _| seen.push(u)).unwrap(), 3);
+        assert_eq!(seen, [1, 2, 3]);
+        assert_eq!(ld.agent.counters().env_steps, 0);
+        assert_eq!(ld.pretrain_bc(|_, _| {}).unwrap(), 0, "pre-trained twice");
+        // The first update after the pre-training is an RL one.
+        for _ in 0..8 {
+            ld.observe(&Transition {
+                obs: &obs,
+                action: &[0.1; 6],
+                gripper: 0,
+                reward: 0.0,
+                done: false,
+                next_obs: &obs,
+                flags: 0,
+            })
+            .unwrap();
+        }
+        ld.train_step().unwrap().unwrap();
+        assert_eq!(
+            (ld.agent.counters().bc_updates, ld.agent.counters().updates),
+            (3, 1)
+        );
+        // A run that has stored transitions keeps its buffers as they are.
+        assert!(!ld.prefill(&demos).unwrap());
+        assert_eq!(ld.buffers.pushed(), (8, 10));
         // Another config's checkpoint is refused rather than silently replaced.
         let other = AgentConfig { hidden: 32, ..cfg };
         assert!(Learner::open(dir.path(), &other).is_err());

@@ -28,6 +28,7 @@ pub mod blob;
 pub mod buffer;
 pub mod checkpoint;
 pub mod config;
+pub mod demos;
 pub mod learner;
 pub mod methods;
 pub mod nn;
