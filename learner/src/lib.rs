@@ -203,10 +203,51 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
         let _ = actor_wake.notify();
         Ok(())
     };
-    publish(&learner)?;
-
     // Fitted once per run: a restarted learner finds it in config.toml already.
     let mut fitting = lc.obs_norm && cfg.obs_scale.is_empty();
+    if let Some(dir) = &lc.demos {
+        let run = &ctx.cfg.run;
+        let want = agents::demos::DemoTarget {
+            task: &run.task,
+            spread: &run.spread,
+            reward: &run.reward,
+            obs_dim: cfg.obs_dim,
+            act_dim: cfg.act_dim,
+        };
+        // The supervisor checked them before the start: changed since, no restart helps.
+        let d = agents::demos::load_for(dir, &want)
+            .map_err(|e| shm_schema::process::Fatal(format!("[learner] demos: {e}")))?;
+        if learner.prefill(&d.records)? {
+            tracing::info!(
+                transitions = d.records.len(),
+                dir = %dir.display(),
+                "intervention buffer pre-filled with demonstrations"
+            );
+        }
+        // The BC policy is pre-trained on the demonstrations, so it must see the inputs the
+        // run acts on: the normalisation comes from them, not from the warm-up.
+        if fitting {
+            let (shift, scale) = agents::demos::obs_normalisation(&d.records);
+            learner.agent.set_obs_normalization(shift, scale)?;
+            persist_normalisation(ctx, &learner)?;
+            fitting = false;
+        }
+        let mut last_loss = f32::NAN;
+        let bc = learner.pretrain_bc(|_, loss| {
+            last_loss = loss;
+            let _ = hb.tick();
+        })?;
+        if bc > 0 {
+            tracing::info!(
+                bc_updates = bc,
+                bc_loss = last_loss,
+                "BC policy pre-trained on the demonstrations"
+            );
+            learner.checkpoint()?;
+        }
+    }
+    publish(&learner)?;
+
     let mut stats = agents::obsnorm::ObsStats::default();
     let mut received = 0u64;
     let mut gaps = 0u64;

@@ -114,6 +114,11 @@ pub struct LearnerSection {
     /// Fit the observation normalisation to the warm-up transitions (then written into
     /// `[agent]` of the run's config.toml and sent with the weights).
     pub obs_norm: bool,
+    /// Demonstrations (`gains demos`) the learner puts into the intervention buffer before
+    /// the first step; IBRL pre-trains its BC policy on them, and the observation
+    /// normalisation is fitted to them instead of the warm-up.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub demos: Option<std::path::PathBuf>,
 }
 
 impl Default for LearnerSection {
@@ -126,6 +131,7 @@ impl Default for LearnerSection {
             checkpoint_every: 500,
             snapshot_every_steps: 1000,
             obs_norm: true,
+            demos: None,
         }
     }
 }

@@ -49,6 +49,10 @@ pub struct TrainOptions {
     /// Continue the run in `out` from its last resume point (`resume.json`), exactly where
     /// an uninterrupted run with the same options would be.
     pub resume: bool,
+    /// Demonstrations (`gains demos`) put into the intervention buffer before the first
+    /// step; the observation normalisation is fitted to them and IBRL pre-trains its BC
+    /// policy on them there.
+    pub demos: Option<PathBuf>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -799,10 +803,43 @@ fn file_lens(out: &Path) -> Vec<u64> {
         .collect()
 }
 
+/// A fresh learner's start from demonstrations: the intervention buffer pre-filled, the
+/// observation normalisation fitted to them (with `obs_norm`), IBRL's BC policy pre-trained
+/// on them; all before the first environment step.
+/// Returns the BC losses of the pre-training, in order (empty for a method without).
+pub fn start_from_demos(
+    learner: &mut Learner,
+    demos: &agents::demos::Demos,
+    obs_norm: bool,
+) -> Result<Vec<f32>> {
+    learner
+        .prefill(&demos.records)
+        .with_context(|| format!("pre-filling from {}", demos.dir.display()))?;
+    if obs_norm {
+        let (shift, scale) = agents::demos::obs_normalisation(&demos.records);
+        learner.agent.set_obs_normalization(shift, scale)?;
+    }
+    let mut losses = Vec::new();
+    learner.pretrain_bc(|_, l| losses.push(l))?;
+    Ok(losses)
+}
+
 pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result<TrainReport> {
     if opt.steps == 0 {
         bail!("--steps must be positive");
     }
+    // Checked before anything is created.
+    let demos = match &opt.demos {
+        Some(d) => Some(crate::demos::load_for(
+            d,
+            opt.task,
+            opt.spread.name(),
+            crate::demos::reward_name(opt.reward),
+        )?),
+        None => None,
+    };
+    // The warm-up does not fit the normalisation again over the demonstrations'.
+    let norm_from_demos = demos.is_some() && opt.obs_norm;
     std::fs::create_dir_all(&opt.out).with_context(|| format!("creating {}", opt.out.display()))?;
     let spec = *opt.task.spec();
     let n_cont = spec.action.continuous.len();
@@ -844,7 +881,11 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
             // A fresh run (or one stopped before its first point): nothing earlier mixes in.
             cut_files(&opt.out, &[0; APPENDED.len()])?;
             let _ = std::fs::remove_dir_all(opt.out.join("buffers"));
-            Learner::open(&opt.out, &opt.agent)?
+            let mut l = Learner::open(&opt.out, &opt.agent)?;
+            if let Some(d) = &demos {
+                start_from_demos(&mut l, d, opt.obs_norm)?;
+            }
+            l
         }
         Some(p) => {
             cut_files(&opt.out, &p.files)?;
@@ -885,7 +926,16 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
     };
     let (mut eval_csv, mut metrics) = (append("eval.csv")?, append("metrics.csv")?);
     if point.is_none() {
-        write_config(opt, &opt.agent)?;
+        if demos.is_some() {
+            // The normalisation fitted and the BC policy pre-trained: the actor acts with
+            // them from the first step.
+            write_config(opt, learner.agent.config())?;
+            chain
+                .actor
+                .offer_weights(&learner::weights_blob(&learner)?, WeightSwap::Step)?;
+        } else {
+            write_config(opt, &opt.agent)?;
+        }
         writeln!(
             eval_csv,
             "env_steps,updates,train_return,success_rate,violation_rate,mean_episode_len,wall_s"
@@ -1031,7 +1081,7 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
             win.grip_close += u64::from(discrete && c.action.policy[n_cont] == 1.0);
         }
         ep_return += f64::from(now.reward);
-        if opt.obs_norm && steps <= opt.warmup {
+        if opt.obs_norm && !norm_from_demos && steps <= opt.warmup {
             obs_stats.add(now.obs());
             if steps == opt.warmup.max(1) {
                 let (shift, scale) = obs_stats.shift_scale();
@@ -1155,7 +1205,7 @@ fn write_config(opt: &TrainOptions, agent: &AgentConfig) -> Result<()> {
     let train = format!(
         "[train]\nmode = \"in-process\"\ntask = \"{}\"\nmethod = \"{}\"\nseed = {}\nsteps = {}\n\
          reward = \"{:?}\"\nspread = \"{}\"\noperator = \"{}\"\nwarmup = {}\nutd = {}\neval_every = {}\n\
-         eval_trials = {}\nsync_every = {}\nobs_norm = {}\n\n[agent]\n",
+         eval_trials = {}\nsync_every = {}\nobs_norm = {}\n{}\n[agent]\n",
         opt.task,
         opt.method.as_str(),
         opt.seed,
@@ -1175,6 +1225,10 @@ fn write_config(opt: &TrainOptions, agent: &AgentConfig) -> Result<()> {
         opt.eval_trials,
         opt.sync_every,
         opt.obs_norm,
+        opt.demos.as_ref().map_or(String::new(), |d| format!(
+            "demos = {}\n",
+            toml::Value::String(d.display().to_string())
+        )),
     );
     let path = opt.out.join("config.toml");
     std::fs::write(&path, train + &agent.to_toml_string()?)
@@ -1215,6 +1269,55 @@ mod tests {
                 "{method:?}: {first:?}"
             );
         }
+    }
+
+    #[test]
+    fn demonstrations_fill_the_buffer_and_ibrl_clones_them_before_the_first_step() {
+        let root = std::env::temp_dir().join(format!("gains-demos-start-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        crate::demos::record(&crate::demos::DemoOptions {
+            task: TaskId::PickCube,
+            episodes: 3,
+            seed: 1,
+            spread: Spread::Standard,
+            reward: RewardMode::Sparse,
+            out: root.join("d"),
+        })
+        .unwrap();
+        let d = crate::demos::load_for(&root.join("d"), TaskId::PickCube, "standard", "sparse")
+            .unwrap();
+        let mut cfg =
+            agent_config_for(TaskId::PickCube, Spread::Standard, Method::Ibrl, 1).unwrap();
+        (cfg.hidden, cfg.batch_size, cfg.ibrl.bc_pretrain_steps) = (32, 32, 200);
+        (cfg.online_capacity, cfg.intervention_capacity) = (1000, 1000);
+        let mut l = Learner::open(&root.join("run"), &cfg).unwrap();
+        let losses = start_from_demos(&mut l, &d, true).unwrap();
+        // Before any env step: the demonstrations in the intervention buffer, nothing online.
+        assert_eq!(l.buffers.pushed(), (0, d.records.len() as u64));
+        assert_eq!(l.agent.counters().env_steps, 0);
+        assert!(
+            !l.agent.config().obs_scale.is_empty(),
+            "normalisation fitted"
+        );
+        // The BC policy was cloned on them: all its steps, its loss well down.
+        assert_eq!(l.agent.counters().bc_updates, 200);
+        assert_eq!(losses.len(), 200);
+        let head: f32 = losses[..10].iter().sum::<f32>() / 10.0;
+        let tail: f32 = losses[190..].iter().sum::<f32>() / 10.0;
+        assert!(tail < 0.5 * head, "BC loss {head} -> {tail}");
+        // A method without pre-training only fills.
+        let gains = agent_config_for(TaskId::PickCube, Spread::Standard, Method::Gains, 1)
+            .map(|c| AgentConfig {
+                hidden: 32,
+                online_capacity: 1000,
+                intervention_capacity: 1000,
+                ..c
+            })
+            .unwrap();
+        let mut g = Learner::open(&root.join("run-gains"), &gains).unwrap();
+        assert!(start_from_demos(&mut g, &d, false).unwrap().is_empty());
+        assert_eq!(g.buffers.intervention.len(), d.records.len());
+        let _ = std::fs::remove_dir_all(&root);
     }
 
     #[test]

@@ -2,6 +2,7 @@
 
 mod bench_runtime;
 mod chain;
+mod demos;
 mod experiment;
 mod inprocess;
 mod launch;
@@ -32,6 +33,9 @@ struct Cli {
 enum Cmd {
     /// Run a task's built-in expert and report success, episode length and violations.
     Expert(ExpertArgs),
+    /// Record a task's built-in expert as demonstrations (successful episodes) for
+    /// `train --demos`.
+    Demos(DemosArgs),
     /// Train a method on a task (`--in-process`: env, agent and intervention rule in one process).
     Train(TrainArgs),
     /// Evaluate the newest checkpoint of a run: deterministic policy, no intervention.
@@ -137,6 +141,28 @@ struct ExpertArgs {
     /// With `--random`: the continuous components are drawn from [-scale, scale].
     #[arg(long, default_value_t = 1.0, requires = "random")]
     scale: f32,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct DemosArgs {
+    #[arg(long, default_value = "pick-cube")]
+    task: TaskId,
+    /// Expert episodes to run; the successful ones are kept.
+    #[arg(long, default_value_t = 20)]
+    episodes: u32,
+    /// A new or empty folder for the demonstrations.
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// The layout of the runs they are for (decides the action components stored).
+    #[arg(long, value_parser = parse_spread, default_value = "standard")]
+    spread: simhost::Spread,
+    /// The reward the runs they are for train on (the transitions store it).
+    #[arg(long, value_enum, default_value = "sparse")]
+    reward: RewardArg,
     #[arg(long)]
     json: bool,
 }
@@ -270,6 +296,11 @@ struct TrainArgs {
     /// Steps a random exploratory gripper action is held (the agent's `gripper_explore_hold`).
     #[arg(long)]
     grip_hold: Option<u32>,
+    /// Demonstrations (`gains demos`) pre-filling the intervention buffer before the first
+    /// step (IBRL pre-trains its BC policy on them); they must be of this run's task,
+    /// layout and reward.
+    #[arg(long, value_name = "DIR")]
+    demos: Option<PathBuf>,
     /// Agent settings in TOML, applied after `--config` (repeatable), e.g. `--agent 'critics = 5'`.
     #[arg(long = "agent", value_name = "TOML")]
     agent_overrides: Vec<String>,
@@ -448,6 +479,7 @@ fn main() -> Result<()> {
     unsafe { agents::prepare_process() };
     match Cli::parse().cmd {
         Cmd::Expert(a) => expert(a),
+        Cmd::Demos(a) => record_demos(a),
         Cmd::Train(a) if a.in_process => train_in_process(a),
         Cmd::Train(a) => train(a),
         Cmd::Eval(a) => eval(a),
@@ -566,6 +598,11 @@ fn resolve_config(a: &TrainArgs) -> Result<(shm_schema::config::RunConfig, PathB
     if let Some(t) = a.eval_trials {
         cfg.supervisor.eval_trials = t;
     }
+    if let Some(d) = &a.demos {
+        // Absolute: the learner process reads them from its own working directory.
+        cfg.learner.demos =
+            Some(std::path::absolute(d).with_context(|| format!("--demos {}", d.display()))?);
+    }
     let task: TaskId = cfg.run.task.parse().map_err(anyhow::Error::msg)?;
     let method = parse_method(&cfg.run.method).map_err(anyhow::Error::msg)?;
     simhost::process::parse_reward(&cfg.run.reward)?;
@@ -592,6 +629,9 @@ fn resolve_config(a: &TrainArgs) -> Result<(shm_schema::config::RunConfig, PathB
     }
     cfg.agent = toml::from_str(&agent.to_toml_string()?)?;
     validate::run(&cfg)?;
+    if let Some(d) = &cfg.learner.demos {
+        demos::load_for(d, task, &cfg.run.spread, &cfg.run.reward)?;
+    }
     let nanos = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)?
         .as_nanos() as u64;
@@ -929,9 +969,18 @@ fn train_in_process(a: TrainArgs) -> Result<()> {
         },
         out: out.clone(),
         resume: a.resume,
+        demos: a
+            .demos
+            .as_deref()
+            .map(std::path::absolute)
+            .transpose()
+            .context("--demos")?,
     };
     validate::at_least_one("--steps", opt.steps)?;
     validate::agent(&opt.agent, task, &out, false)?;
+    if let Some(d) = &opt.demos {
+        demos::load_for(d, task, opt.spread.name(), demos::reward_name(opt.reward))?;
+    }
     let _folder = runfolder::claim(&out, a.claim(), opt.agent.seed ^ shm_schema::now_ns())?;
     let report = inprocess::train(&opt, |p| {
         println!(
@@ -998,6 +1047,37 @@ fn bench_learner(a: BenchLearnerArgs) -> Result<()> {
     println!("{}", serde_json::to_string_pretty(&report)?);
     if a.json {
         println!("{}", serde_json::to_string(&report)?);
+    }
+    Ok(())
+}
+
+fn record_demos(a: DemosArgs) -> Result<()> {
+    let o = demos::DemoOptions {
+        task: a.task,
+        episodes: a.episodes,
+        seed: a.seed,
+        spread: a.spread,
+        reward: reward_mode(a.reward),
+        out: a.out,
+    };
+    let m = demos::record(&o)?;
+    println!(
+        "{} demonstrations: {} of {} expert episodes succeeded and were kept ({:.1} %), {} \
+         transitions (obs {}, act {}, spread {}, reward {}, seed {}) in {}",
+        m.task,
+        m.kept_episodes,
+        m.episodes,
+        100.0 * m.expert_success_rate,
+        m.transitions,
+        m.obs_dim,
+        m.act_dim,
+        m.spread,
+        m.reward,
+        m.seed,
+        o.out.display()
+    );
+    if a.json {
+        println!("{}", serde_json::to_string(&m)?);
     }
     Ok(())
 }

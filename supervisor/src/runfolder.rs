@@ -638,12 +638,24 @@ pub fn resume_check(
             ("spread", c.run.spread.clone()),
         ]
     };
-    let changed: Vec<String> = r(stored)
+    let mut changed: Vec<String> = r(stored)
         .into_iter()
         .zip(r(cfg))
         .filter(|(a, b)| a.1 != b.1)
         .map(|(a, b)| format!("[run] {} ({} in the run, {} now)", a.0, a.1, b.1))
         .collect();
+    // The buffers hold the run's own demonstrations (or none): others cannot join them.
+    if stored.learner.demos != cfg.learner.demos {
+        let show = |d: &Option<PathBuf>| {
+            d.as_ref()
+                .map_or("none".into(), |p| p.display().to_string())
+        };
+        changed.push(format!(
+            "[learner] demos ({} in the run, {} now)",
+            show(&stored.learner.demos),
+            show(&cfg.learner.demos)
+        ));
+    }
     if !changed.is_empty() {
         bail!(
             "--resume: {} cannot continue with other settings: {}",
