@@ -92,6 +92,9 @@ struct FileDecl {
     operator: Option<String>,
     warmup: Option<u64>,
     utd: Option<u32>,
+    /// `[demos]`: task = a folder of `gains demos` (relative to this file), for every cell
+    /// of that task (`train --demos`).
+    demos: Option<BTreeMap<String, PathBuf>>,
     /// Sliding window of the plotted curves, in evaluation points.
     smooth: Option<usize>,
     #[serde(default)]
@@ -207,6 +210,8 @@ pub struct Spec {
     pub operator: String,
     pub warmup: Option<u64>,
     pub utd: Option<u32>,
+    /// Demonstrations by task (`train --demos`), absolute.
+    pub demos: std::collections::HashMap<TaskId, PathBuf>,
     pub smooth: usize,
     pub paper_note: Option<String>,
     /// Final success in %, by `task.method` or `task.method.variant`.
@@ -485,6 +490,17 @@ impl Spec {
                 operator: None,
             });
         }
+        let mut demos = std::collections::HashMap::new();
+        for (t, dir) in decl.demos.iter().flatten() {
+            let task: TaskId = t
+                .parse()
+                .map_err(|e| anyhow::anyhow!("{}: [demos] {t:?}: {e}", file.display()))?;
+            let dir = std::path::absolute(file.parent().unwrap_or(Path::new(".")).join(dir))?;
+            // The cells train on the standard layout and the sparse reward.
+            crate::demos::load_for(&dir, task, "standard", "sparse")
+                .with_context(|| format!("{}: [demos] {t}", file.display()))?;
+            demos.insert(task, dir);
+        }
         let out = out.unwrap_or_else(|| default_out(&name, quick));
         let paper_note = decl.paper.as_ref().and_then(|p| p.note.clone());
         let paper = decl
@@ -518,6 +534,7 @@ impl Spec {
             operator,
             warmup: q.and_then(|q| q.warmup).or(decl.warmup),
             utd: decl.utd,
+            demos,
             smooth: decl.smooth.unwrap_or(3).max(1),
             paper_note,
             paper,
@@ -688,6 +705,9 @@ impl Spec {
         if let Some(u) = self.utd {
             kv("--utd", u.to_string());
         }
+        if let Some(d) = self.demos.get(&c.task) {
+            kv("--demos", d.display().to_string());
+        }
         let v = &self.variants[c.variant];
         if !v.overrides.is_empty() {
             kv("--agent", v.agent_toml()?);
@@ -807,6 +827,14 @@ pub fn config_differences(spec: &Spec, c: &Cell, cfg: &RunConfig) -> Vec<String>
         && i("utd") != Some(i64::from(u))
     {
         d.push(format!("[train] utd differs (the experiment: {u})"));
+    }
+    let want = spec.demos.get(&c.task).map(|p| p.display().to_string());
+    if s("demos") != want {
+        d.push(format!(
+            "[train] demos = {} (the experiment: {})",
+            s("demos").map_or("none".into(), |v| format!("{v:?}")),
+            want.map_or("none".into(), |v| format!("{v:?}"))
+        ));
     }
     holds(&cfg.agent, &spec.variants[c.variant].overrides, "", &mut d);
     d
@@ -1393,6 +1421,54 @@ mod tests {
         let args = s.train_args(c).unwrap();
         let agent = &args[args.iter().position(|a| a == "--agent").unwrap() + 1];
         assert!(agent.contains("[ablation]") && agent.contains("pessimistic_exploration = false"));
+    }
+
+    #[test]
+    fn an_experiments_demos_reach_its_cells_of_that_task() {
+        let f = write("demos", &format!("{SMALL}[demos]\n\"pick-cube\" = \"d\"\n"));
+        let d = f.parent().unwrap().join("d");
+        let _ = std::fs::remove_dir_all(&d);
+        crate::demos::record(&crate::demos::DemoOptions {
+            task: TaskId::PickCube,
+            episodes: 1,
+            seed: 0,
+            spread: simhost::Spread::Standard,
+            reward: simhost::RewardMode::Sparse,
+            out: d.clone(),
+        })
+        .unwrap();
+        let s = Spec::load(&f, false, None).unwrap();
+        let args = s.train_args(&s.cells()[0]).unwrap();
+        let at = args.iter().position(|a| a == "--demos").unwrap();
+        assert_eq!(
+            PathBuf::from(&args[at + 1]),
+            std::path::absolute(&d).unwrap()
+        );
+        // A run without them is not this cell's.
+        let cfg = RunConfig {
+            train: toml::Table::new(),
+            agent: toml::Table::new(),
+        };
+        let diff = config_differences(&s, &s.cells()[0], &cfg);
+        assert!(
+            diff.iter().any(|x| x.starts_with("[train] demos = none")),
+            "{diff:?}"
+        );
+        // Another task's demonstrations are refused when the file is read.
+        let g = write(
+            "demos-bad",
+            &format!(
+                "{SMALL}[demos]\n\"open-cabinet\" = \"../gains-exp-demos-{}/d\"\n",
+                std::process::id()
+            ),
+        );
+        let err = format!("{:#}", Spec::load(&g, false, None).unwrap_err());
+        assert!(
+            err.contains("[demos] open-cabinet") && err.contains("another run"),
+            "{err}"
+        );
+        let _ = std::fs::remove_dir_all(f.parent().unwrap());
+        let _ = std::fs::remove_dir_all(g.parent().unwrap());
     }
 
     #[test]
