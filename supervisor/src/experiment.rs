@@ -496,9 +496,12 @@ impl Spec {
                 .parse()
                 .map_err(|e| anyhow::anyhow!("{}: [demos] {t:?}: {e}", file.display()))?;
             let dir = std::path::absolute(file.parent().unwrap_or(Path::new(".")).join(dir))?;
-            // The cells train on the standard layout and the sparse reward.
-            crate::demos::load_for(&dir, task, "standard", "sparse")
-                .with_context(|| format!("{}: [demos] {t}", file.display()))?;
+            // The cells train on the standard layout and the sparse reward. A folder not
+            // yet recorded is recorded by `run` before any cell starts.
+            if !demos_missing(&dir) {
+                crate::demos::load_for(&dir, task, "standard", "sparse")
+                    .with_context(|| format!("{}: [demos] {t}", file.display()))?;
+            }
             demos.insert(task, dir);
         }
         let out = out.unwrap_or_else(|| default_out(&name, quick));
@@ -1110,6 +1113,14 @@ fn run_cell(
     })
 }
 
+/// Demonstrations a missing `[demos]` folder is recorded with: the paper's IBRL count.
+const DEMO_EPISODES: u32 = 20;
+
+/// Whether a `[demos]` folder is still to be recorded (absent, or empty).
+fn demos_missing(dir: &Path) -> bool {
+    std::fs::read_dir(dir).map_or(true, |mut e| e.next().is_none())
+}
+
 pub fn run(a: ExperimentArgs) -> Result<()> {
     crate::validate::at_least_one("--jobs", a.jobs as u64)?;
     let spec = Spec::load_with(&a.file, a.quick, a.out.clone(), a.runs.clone())?;
@@ -1185,7 +1196,20 @@ pub fn run(a: ExperimentArgs) -> Result<()> {
             CellState::Missing => {}
         }
     }
+    let mut to_record: Vec<(TaskId, &PathBuf)> = spec
+        .demos
+        .iter()
+        .filter(|(t, d)| demos_missing(d) && todo.iter().any(|(c, _)| c.task == **t))
+        .map(|(t, d)| (*t, d))
+        .collect();
+    to_record.sort_by_key(|(t, _)| t.to_string());
     if a.dry_run {
+        for (t, d) in &to_record {
+            println!(
+                "would record: {DEMO_EPISODES} demonstrations of {t} into {}",
+                d.display()
+            );
+        }
         for (c, _) in &todo {
             println!(
                 "would run: {} {}",
@@ -1194,6 +1218,24 @@ pub fn run(a: ExperimentArgs) -> Result<()> {
             );
         }
         return Ok(());
+    }
+    for (task, dir) in to_record {
+        let m = crate::demos::record(&crate::demos::DemoOptions {
+            task,
+            episodes: DEMO_EPISODES,
+            seed: 0,
+            spread: simhost::Spread::Standard,
+            reward: simhost::RewardMode::Sparse,
+            out: dir.clone(),
+        })
+        .with_context(|| format!("recording the [demos] of {task} into {}", dir.display()))?;
+        println!(
+            "recorded {task} demonstrations: {} of {} expert episodes kept, {} transitions, in {}",
+            m.kept_episodes,
+            m.episodes,
+            m.transitions,
+            dir.display()
+        );
     }
     std::fs::copy(&spec.file, spec.out.join("experiment.toml")).with_context(|| {
         format!(
@@ -1469,6 +1511,25 @@ mod tests {
         );
         let _ = std::fs::remove_dir_all(f.parent().unwrap());
         let _ = std::fs::remove_dir_all(g.parent().unwrap());
+    }
+
+    #[test]
+    fn a_demos_folder_not_yet_recorded_is_accepted_and_a_stray_one_refused() {
+        let f = write(
+            "demos-new",
+            &format!("{SMALL}[demos]\n\"pick-cube\" = \"d\"\n"),
+        );
+        let d = f.parent().unwrap().join("d");
+        let _ = std::fs::remove_dir_all(&d);
+        let s = Spec::load(&f, false, None).unwrap();
+        assert!(demos_missing(&s.demos[&TaskId::PickCube]));
+        std::fs::create_dir_all(&d).unwrap();
+        assert!(demos_missing(&d), "an empty folder is still to be recorded");
+        std::fs::write(d.join("notes.txt"), "mine").unwrap();
+        assert!(!demos_missing(&d));
+        let err = format!("{:#}", Spec::load(&f, false, None).unwrap_err());
+        assert!(err.contains("[demos] pick-cube"), "{err}");
+        let _ = std::fs::remove_dir_all(f.parent().unwrap());
     }
 
     #[test]
