@@ -271,19 +271,12 @@ pub fn evaluate_run(
 /// be looked at while it goes on.
 fn newest_checkpoint(run: &Path) -> Result<PathBuf> {
     let latest = run.join("checkpoints").join("latest.safetensors");
-    let point = run.join(RESUME);
-    if latest.exists() || !point.exists() {
+    if latest.exists() {
         return Ok(latest);
     }
-    #[derive(Deserialize)]
-    struct Named {
-        checkpoint: String,
-        start: Start,
-    }
-    let p: Named = serde_json::from_str(
-        &std::fs::read_to_string(&point).with_context(|| format!("reading {}", point.display()))?,
-    )
-    .with_context(|| format!("{} is damaged", point.display()))?;
+    let Some(p) = load_resume_point(run)? else {
+        return Ok(latest);
+    };
     eprintln!(
         "gains eval: {} has no latest.safetensors yet; evaluating its last resume point \
          ({}, at env step {})",
@@ -739,8 +732,9 @@ fn options_fingerprint(opt: &TrainOptions) -> String {
     format!("{o:?}")
 }
 
-fn read_resume_point(opt: &TrainOptions) -> Result<Option<ResumePoint>> {
-    let path = opt.out.join(RESUME);
+/// `<out>/resume.json`, read and of this gains's schema; `None` where there is none.
+fn load_resume_point(out: &Path) -> Result<Option<ResumePoint>> {
+    let path = out.join(RESUME);
     if !path.exists() {
         return Ok(None);
     }
@@ -755,6 +749,13 @@ fn read_resume_point(opt: &TrainOptions) -> Result<Option<ResumePoint>> {
             p.schema
         );
     }
+    Ok(Some(p))
+}
+
+fn read_resume_point(opt: &TrainOptions) -> Result<Option<ResumePoint>> {
+    let Some(p) = load_resume_point(&opt.out)? else {
+        return Ok(None);
+    };
     if p.options != options_fingerprint(opt) {
         bail!(
             "--resume needs the options the run in {} was started with (see its config.toml); \
