@@ -420,16 +420,7 @@ impl Policy {
             return Ok(gripper);
         }
         if self.selection == Selection::Ibrl {
-            let bc = self
-                .w
-                .bc
-                .as_ref()
-                .ok_or_else(|| Error::Config("IBRL policy without BC weights".into()))?;
-            // The BC action lands in the second candidate's row (its tanh in place).
-            let row = &mut self.x[oa..2 * oa];
-            row[..o].copy_from_slice(obs);
-            bc.forward(obs, 1, &mut self.scratch, &mut row[o..]);
-            row[o..].iter_mut().for_each(|v| *v = v.tanh());
+            self.bc_into_second_row(obs)?;
         }
         self.score_candidates(n);
         let best = argmax(&self.score[..n]);
@@ -442,21 +433,28 @@ impl Policy {
     fn ibrl_eval_choice(&mut self, obs: &[f32], action: &mut [f32]) -> Result<(), Error> {
         let (o, a) = (self.obs_dim, self.act_dim);
         let oa = o + a;
+        self.x[..o].copy_from_slice(obs);
+        self.x[o..oa].copy_from_slice(action);
+        self.bc_into_second_row(obs)?;
+        self.score_candidates(2);
+        if self.score[1] > self.score[0] {
+            action.copy_from_slice(&self.x[oa + o..2 * oa]);
+        }
+        Ok(())
+    }
+
+    /// IBRL's BC action, `tanh` of the BC policy, with `obs` into the second candidate row.
+    fn bc_into_second_row(&mut self, obs: &[f32]) -> Result<(), Error> {
+        let (o, oa) = (self.obs_dim, self.obs_dim + self.act_dim);
         let bc = self
             .w
             .bc
             .as_ref()
             .ok_or_else(|| Error::Config("IBRL policy without BC weights".into()))?;
-        let (rl, bc_row) = self.x[..2 * oa].split_at_mut(oa);
-        rl[..o].copy_from_slice(obs);
-        rl[o..].copy_from_slice(action);
-        bc_row[..o].copy_from_slice(obs);
-        bc.forward(obs, 1, &mut self.scratch, &mut bc_row[o..]);
-        bc_row[o..].iter_mut().for_each(|v| *v = v.tanh());
-        self.score_candidates(2);
-        if self.score[1] > self.score[0] {
-            action.copy_from_slice(&self.x[oa + o..2 * oa]);
-        }
+        let row = &mut self.x[oa..2 * oa];
+        row[..o].copy_from_slice(obs);
+        bc.forward(obs, 1, &mut self.scratch, &mut row[o..]);
+        row[o..].iter_mut().for_each(|v| *v = v.tanh());
         Ok(())
     }
 
