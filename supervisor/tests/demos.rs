@@ -6,10 +6,13 @@
 use std::path::Path;
 use std::process::{Command, Output};
 
-use agents::{AgentConfig, Batch, ReplayBuffers, flags};
+use agents::{ReplayBuffers, flags};
 
 mod common;
+#[path = "common/runs.rs"]
+mod runs;
 use common::Cleanup;
+use runs::{agent_config, records};
 
 fn gains(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_gains"))
@@ -28,24 +31,17 @@ fn ok(args: &[&str]) -> String {
     String::from_utf8_lossy(&o.stdout).into_owned()
 }
 
+/// `gains args` must fail: its stderr.
+fn refused(args: &[&str]) -> String {
+    let o = gains(args);
+    assert!(!o.status.success(), "gains {args:?} succeeded");
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
 fn dir(name: &str) -> Cleanup {
     let d = std::env::temp_dir().join(format!("gains-demos-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     Cleanup(d)
-}
-
-fn agent_config(run: &Path) -> AgentConfig {
-    let text = std::fs::read_to_string(run.join("config.toml")).unwrap();
-    let t: toml::Table = toml::from_str(&text).unwrap();
-    AgentConfig::from_toml_str(&toml::to_string(t["agent"].as_table().unwrap()).unwrap()).unwrap()
-}
-
-fn records(ring: &agents::buffer::MmapRing) -> Batch {
-    let mut b = Batch::default();
-    for i in 0..ring.len() {
-        ring.copy_into(i, &mut b);
-    }
-    b
 }
 
 /// The run's intervention buffer starts with the demonstrations, record for record, and
@@ -107,13 +103,13 @@ fn demonstrations_prefill_both_runtimes_and_ibrl_clones_them_first() {
             .all(|&f| f & flags::DEMO != 0 && f & flags::INTERVENTION != 0)
     );
     // Never written over.
-    let o = gains(&["demos", "--episodes", "1", "--out", d.to_str().unwrap()]);
-    assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("not empty"));
+    assert!(
+        refused(&["demos", "--episodes", "1", "--out", d.to_str().unwrap()]).contains("not empty")
+    );
 
     // Another task's run is refused before its folder exists.
     let other = root.join("other");
-    let o = gains(&[
+    let err = refused(&[
         "train",
         "--in-process",
         "--task",
@@ -123,13 +119,12 @@ fn demonstrations_prefill_both_runtimes_and_ibrl_clones_them_first() {
         "--out",
         other.to_str().unwrap(),
     ]);
-    let err = String::from_utf8_lossy(&o.stderr);
     assert!(
-        !o.status.success() && err.contains("task pick-cube (the run: open-cabinet)"),
+        err.contains("task pick-cube (the run: open-cabinet)"),
         "{err}"
     );
     assert!(!other.exists());
-    let o = gains(&[
+    refused(&[
         "train",
         "--task",
         "open-cabinet",
@@ -138,7 +133,6 @@ fn demonstrations_prefill_both_runtimes_and_ibrl_clones_them_first() {
         "--out",
         other.to_str().unwrap(),
     ]);
-    assert!(!o.status.success());
     assert!(!other.exists());
 
     // Damaged ones too.
@@ -151,7 +145,7 @@ fn demonstrations_prefill_both_runtimes_and_ibrl_clones_them_first() {
     let mid = bytes.len() / 2;
     bytes[mid] ^= 0x40;
     std::fs::write(bad.join(agents::demos::RECORDS), bytes).unwrap();
-    let o = gains(&[
+    let err = refused(&[
         "train",
         "--in-process",
         "--demos",
@@ -159,8 +153,7 @@ fn demonstrations_prefill_both_runtimes_and_ibrl_clones_them_first() {
         "--out",
         other.to_str().unwrap(),
     ]);
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && err.contains("damaged"), "{err}");
+    assert!(err.contains("damaged"), "{err}");
     assert!(!other.exists());
 
     let common = [
@@ -210,7 +203,7 @@ fn demonstrations_prefill_both_runtimes_and_ibrl_clones_them_first() {
         "--out",
         d2.to_str().unwrap(),
     ]);
-    let o = gains(&[
+    let err = refused(&[
         "train",
         "--resume",
         "--steps",
@@ -221,9 +214,5 @@ fn demonstrations_prefill_both_runtimes_and_ibrl_clones_them_first() {
         "--out",
         mp.to_str().unwrap(),
     ]);
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        !o.status.success() && err.contains("[learner] demos"),
-        "{err}"
-    );
+    assert!(err.contains("[learner] demos"), "{err}");
 }

@@ -6,10 +6,13 @@
 use std::path::Path;
 use std::process::Command;
 
-use agents::{AgentConfig, Batch, ReplayBuffers};
+use agents::{Batch, ReplayBuffers};
 
 mod common;
+#[path = "common/runs.rs"]
+mod runs;
 use common::Cleanup;
+use runs::{agent_config, records};
 
 fn gains() -> Command {
     Command::new(env!("CARGO_BIN_EXE_gains"))
@@ -33,22 +36,6 @@ fn run(args: &[&str], out: &Path) {
         "gains train {args:?}: {}",
         String::from_utf8_lossy(&o.stderr)
     );
-}
-
-/// The run's agent configuration (`[agent]` of its config.toml).
-fn agent_config(run: &Path) -> AgentConfig {
-    let text = std::fs::read_to_string(run.join("config.toml")).unwrap();
-    let t: toml::Table = toml::from_str(&text).unwrap();
-    AgentConfig::from_toml_str(&toml::to_string(t["agent"].as_table().unwrap()).unwrap()).unwrap()
-}
-
-/// Every stored record of one ring, oldest first.
-fn records(ring: &agents::buffer::MmapRing) -> Batch {
-    let mut b = Batch::default();
-    for i in 0..ring.len() {
-        ring.copy_into(i, &mut b);
-    }
-    b
 }
 
 /// The first `n` records of `a` and `b` are identical, field by field.
