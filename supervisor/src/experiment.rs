@@ -17,9 +17,11 @@
 //!
 //! A cell is finished when its run folder holds the final checkpoint
 //! (`checkpoints/latest.safetensors`, written after the last evaluation) and its `eval.csv`
-//! reaches the cell's steps. A run folder whose `config.toml` disagrees with the cell
-//! (another task, method, seed, steps, evaluation or agent setting) is refused before
-//! anything runs, and nothing in it is touched.
+//! reaches the cell's steps; a finished run of fewer steps than the cell's is trained on from
+//! its last resume point (so raising an experiment's `steps` reruns nothing). A run folder
+//! whose `config.toml` disagrees with the cell (another task, method, seed, evaluation or
+//! agent setting, or more steps) is refused before anything runs, and nothing in it is
+//! touched.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::io::{BufRead, Write};
@@ -801,7 +803,6 @@ pub fn config_differences(spec: &Spec, c: &Cell, cfg: &RunConfig) -> Vec<String>
     }
     let expect_int = [
         ("seed", c.seed as i64),
-        ("steps", c.steps as i64),
         ("eval_every", spec.eval_every_for(c.task) as i64),
         ("eval_trials", i64::from(spec.eval_trials)),
     ];
@@ -812,6 +813,17 @@ pub fn config_differences(spec: &Spec, c: &Cell, cfg: &RunConfig) -> Vec<String>
                 i(k).map_or("missing".into(), |v| v.to_string())
             ));
         }
+    }
+    // A run of a smaller budget is trained on to the cell's (`--resume` with the larger
+    // `--steps`); one of a larger budget is another run.
+    match i("steps") {
+        Some(n) if (1..=c.steps as i64).contains(&n) => {}
+        n => d.push(format!(
+            "[train] steps = {} (the experiment: {}; a run is trained on to a larger budget, \
+             never cut to a smaller one)",
+            n.map_or("missing".into(), |v| v.to_string()),
+            c.steps
+        )),
     }
     let op = s("operator").unwrap_or_default();
     let op_kind = if op.starts_with("rule") { "rule" } else { &op };
@@ -1583,5 +1595,20 @@ mod tests {
         let d = config_differences(&s, c, &other);
         assert_eq!(d.len(), 1, "{d:?}");
         assert!(d[0].contains("polyak_tau"), "{d:?}");
+        // A smaller budget is trained on (a resume), a larger one is another run.
+        let with_steps = |n: i64| {
+            let mut train = cfg.train.clone();
+            train.insert("steps".into(), n.into());
+            RunConfig {
+                train,
+                agent: cfg.agent.clone(),
+            }
+        };
+        assert!(config_differences(&s, c, &with_steps(400)).is_empty());
+        let d = config_differences(&s, c, &with_steps(800));
+        assert!(
+            d.len() == 1 && d[0].contains("[train] steps = 800"),
+            "{d:?}"
+        );
     }
 }

@@ -732,6 +732,21 @@ fn options_fingerprint(opt: &TrainOptions) -> String {
     format!("{o:?}")
 }
 
+/// The steps the run in `out` was last asked for (its config.toml's `[train] steps`): a
+/// resume may ask for more, never for other options.
+fn asked_steps(out: &Path) -> Result<u64> {
+    let path = out.join("config.toml");
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let t: toml::Table =
+        toml::from_str(&text).with_context(|| format!("{} is damaged", path.display()))?;
+    t.get("train")
+        .and_then(|t| t.get("steps"))
+        .and_then(toml::Value::as_integer)
+        .and_then(|s| u64::try_from(s).ok())
+        .with_context(|| format!("{} records no [train] steps", path.display()))
+}
+
 /// `<out>/resume.json`, read and of this gains's schema; `None` where there is none.
 fn load_resume_point(out: &Path) -> Result<Option<ResumePoint>> {
     let path = out.join(RESUME);
@@ -752,17 +767,23 @@ fn load_resume_point(out: &Path) -> Result<Option<ResumePoint>> {
     Ok(Some(p))
 }
 
+/// The resume point of `opt.out`, its options checked against `opt`'s (`steps` aside: a
+/// larger `--steps` trains the run on, as the multi-process runtime does).
 fn read_resume_point(opt: &TrainOptions) -> Result<Option<ResumePoint>> {
     let Some(p) = load_resume_point(&opt.out)? else {
         return Ok(None);
     };
-    if p.options != options_fingerprint(opt) {
+    let given = options_fingerprint(&TrainOptions {
+        steps: asked_steps(&opt.out)?,
+        ..opt.clone()
+    });
+    if p.options != given {
         bail!(
             "--resume needs the options the run in {} was started with (see its config.toml); \
              these differ:\n  run:   {}\n  given: {}",
             opt.out.display(),
             p.options,
-            options_fingerprint(opt)
+            given
         );
     }
     Ok(Some(p))
@@ -852,20 +873,34 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
         opt.task.name()
     );
     let last = opt.out.join("checkpoints").join("latest.safetensors");
-    if opt.resume && last.exists() {
-        bail!(
-            "--resume: the run in {} is finished ({} is its final checkpoint); nothing was \
-             changed. `gains eval --run {}` evaluates it; --overwrite starts it over",
-            opt.out.display(),
-            last.display(),
-            opt.out.display()
-        );
+    // A finished run trains on when a larger --steps is asked for: from its last resume
+    // point (before the end), so its figures are those of one run of the larger budget.
+    let finished = opt.resume && last.exists();
+    if finished {
+        let done = asked_steps(&opt.out)?;
+        if opt.steps <= done {
+            bail!(
+                "--resume: the run in {} is finished ({} is its final checkpoint, after {done} \
+                 steps); nothing was changed. `gains eval --run {}` evaluates it, a --steps \
+                 above {done} trains it on, --overwrite starts it over",
+                opt.out.display(),
+                last.display(),
+                opt.out.display()
+            );
+        }
     }
     let point = if opt.resume {
         read_resume_point(opt)?
     } else {
         None
     };
+    if finished && point.is_none() {
+        bail!(
+            "--resume: {} is finished but has no resume point ({RESUME}) to train on from; \
+             nothing was changed",
+            opt.out.display()
+        );
+    }
     if opt.resume && point.is_none() {
         eprintln!(
             "gains: {} has no resume point yet (none before the first evaluation after \
@@ -912,6 +947,23 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                 l.set_sampler_state(&p.sampler),
                 "{RESUME}: a malformed sampler state"
             );
+            if finished {
+                // The shorter run's final policy stays beside the longer one's.
+                let keep =
+                    last.with_file_name(format!("final-{}.safetensors", asked_steps(&opt.out)?));
+                std::fs::rename(&last, &keep)
+                    .with_context(|| format!("moving {} to {}", last.display(), keep.display()))?;
+                eprintln!(
+                    "gains: training {} on to {} steps from its resume point at {} steps (the \
+                     shorter run's final policy: {})",
+                    opt.out.display(),
+                    opt.steps,
+                    p.start.steps,
+                    keep.display()
+                );
+            }
+            // The budget asked for now, so a later resume compares with it.
+            write_config(opt, l.agent.config())?;
             l
         }
     };

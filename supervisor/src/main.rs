@@ -308,8 +308,9 @@ struct TrainArgs {
     /// --resume / --overwrite) one of gains' run folders.
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Continue the run in --out (multi-process runs): buffers, checkpoint and logs are kept,
-    /// the run's config.toml is the base of the configuration and --steps the total.
+    /// Continue the run in --out: buffers, checkpoint and logs are kept and --steps is the
+    /// total (a larger one trains a finished run on). Multi-process runs take the run's
+    /// config.toml as the base; --in-process needs the run's own options again.
     #[arg(long, conflicts_with = "overwrite")]
     resume: bool,
     /// Start over in --out: the earlier run is moved into <out>/.trash-<time> (nothing is

@@ -1,7 +1,8 @@
 //! `gains train --in-process --resume`: a run killed (SIGKILL, at no chosen moment) after
 //! its first resume points continues from the last one and ends with the same curve, the
 //! same training windows and the same stored transitions as an uninterrupted run of the
-//! same seed; wall-clock columns aside.
+//! same seed; wall-clock columns aside. A finished run given a larger `--steps` trains on
+//! to the same figures as a run of that budget from the start.
 
 use std::path::Path;
 use std::process::{Command, Stdio};
@@ -22,8 +23,6 @@ const ARGS: &[&str] = &[
     "sim-inconsistent",
     "--seed",
     "3",
-    "--steps",
-    "1500",
     "--warmup",
     "200",
     "--eval-every",
@@ -33,9 +32,21 @@ const ARGS: &[&str] = &[
     "--quiet",
 ];
 
+/// The run's budget; `train_for` gives another.
+const STEPS: &str = "1500";
+
 fn train(out: &Path, extra: &[&str]) -> Command {
+    train_for(out, STEPS, extra)
+}
+
+fn train_for(out: &Path, steps: &str, extra: &[&str]) -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_gains"));
-    c.arg("train").args(ARGS).args(extra).arg("--out").arg(out);
+    c.arg("train")
+        .args(ARGS)
+        .args(["--steps", steps])
+        .args(extra)
+        .arg("--out")
+        .arg(out);
     c
 }
 
@@ -145,4 +156,47 @@ fn a_killed_in_process_run_resumes_exactly_where_an_uninterrupted_one_would_be()
     let o = train(&cut, &["--resume"]).output().unwrap();
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && e.contains("is finished"), "{e}");
+
+    extended_run_equals_the_whole(&whole);
+}
+
+fn assert_same_run(whole: &Path, other: &Path) {
+    for f in ["eval.csv", "metrics.csv"] {
+        assert_eq!(
+            without_wall(&whole.join(f)),
+            without_wall(&other.join(f)),
+            "{f} differs"
+        );
+    }
+    let (a, b) = (records(whole), records(other));
+    assert_eq!(a.0.obs, b.0.obs, "online observations");
+    assert_eq!(a.0.act, b.0.act, "online actions");
+    assert_eq!(a.1.obs, b.1.obs, "intervention observations");
+}
+
+/// A finished run of 1000 steps, trained on with `--resume --steps 1500`, ends as the
+/// 1500-step run did; a budget not above the run's own is refused with nothing changed.
+fn extended_run_equals_the_whole(whole: &Path) {
+    let short = dir("short");
+    let o = train_for(&short, "1000", &[]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let final_1000 = std::fs::read(short.join("checkpoints/latest.safetensors")).unwrap();
+    for steps in ["1000", "800"] {
+        let o = train_for(&short, steps, &["--resume"]).output().unwrap();
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && e.contains("is finished"), "{e}");
+        assert_eq!(
+            std::fs::read(short.join("checkpoints/latest.safetensors")).unwrap(),
+            final_1000
+        );
+    }
+    let o = train_for(&short, "1500", &["--resume"]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_same_run(whole, &short);
+    // The shorter run's final policy is kept beside the longer one's.
+    assert_eq!(
+        std::fs::read(short.join("checkpoints/final-1000.safetensors")).unwrap(),
+        final_1000
+    );
+    assert!(short.join("checkpoints/latest.safetensors").exists());
 }
