@@ -107,6 +107,18 @@ struct FileDecl {
     /// Also evaluate each finished run's final checkpoint under the task's disturbance.
     disturb_trials: Option<u32>,
     paper_robustness: Option<PaperDecl>,
+    value_distribution: Option<ValueDistDecl>,
+}
+
+/// `[value_distribution]`: the runs keep their whole agent at `stages` (env steps), and the
+/// report draws every critic's atoms there at `states` fixed states (the paper's figure
+/// "Distributional Q-value Estimates at Different Stages of Training").
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ValueDistDecl {
+    pub stages: Vec<u64>,
+    /// The first observations of this many evaluation episodes (default 4).
+    pub states: Option<u32>,
 }
 
 /// An experiment on another one's run folders (`runs_from`): its final checkpoints
@@ -155,6 +167,7 @@ struct QuickDecl {
     seeds: Option<Vec<u64>>,
     tasks: Option<Vec<String>>,
     methods: Option<Vec<String>>,
+    value_distribution: Option<ValueDistDecl>,
 }
 
 #[derive(Deserialize)]
@@ -220,6 +233,8 @@ pub struct Spec {
     pub paper: BTreeMap<String, f64>,
     /// Total training safety violations, same keys.
     pub paper_violations: BTreeMap<String, f64>,
+    /// Stages and states of the value-distribution figure (`None`: none).
+    pub value_distribution: Option<ValueDistDecl>,
 }
 
 /// One run of the grid.
@@ -360,6 +375,7 @@ impl Spec {
                 paper: BTreeMap::new(),
                 paper_violations: BTreeMap::new(),
                 paper_note: None,
+                value_distribution: None,
                 ..base
             };
             if let Some(p) = d.paper_robustness {
@@ -514,6 +530,31 @@ impl Spec {
             .map(|p| p.success.clone())
             .unwrap_or_default();
         let paper_violations = decl.paper_violations.clone().unwrap_or_default();
+        let value_distribution = q
+            .and_then(|q| q.value_distribution.clone())
+            .or(decl.value_distribution.clone());
+        if let Some(v) = &value_distribution {
+            let last = tasks.iter().map(|t| steps[t.name()]).min().unwrap_or(0);
+            let ascending = v.stages.windows(2).all(|w| w[0] < w[1]);
+            if v.stages.is_empty()
+                || !ascending
+                || v.stages[0] == 0
+                || v.stages[v.stages.len() - 1] > last
+            {
+                bail!(
+                    "{}: [value_distribution] stages {:?}: give ascending env steps in 1..={last} \
+                     (the smallest steps of the experiment's tasks)",
+                    file.display(),
+                    v.stages
+                );
+            }
+            if v.states == Some(0) {
+                bail!(
+                    "{}: [value_distribution] states must be positive",
+                    file.display()
+                );
+            }
+        }
         let spec = Spec {
             name,
             description: decl.description.clone().unwrap_or_default(),
@@ -544,6 +585,7 @@ impl Spec {
             paper_note,
             paper,
             paper_violations,
+            value_distribution,
         };
         spec.check_paper_keys(Some(&decl))?;
         spec.check_agent_settings()?;
@@ -712,6 +754,10 @@ impl Spec {
         }
         if let Some(d) = self.demos.get(&c.task) {
             kv("--demos", d.display().to_string());
+        }
+        if let Some(vd) = &self.value_distribution {
+            let list: Vec<String> = vd.stages.iter().map(u64::to_string).collect();
+            kv("--snapshots", list.join(","));
         }
         let v = &self.variants[c.variant];
         if !v.overrides.is_empty() {
@@ -1200,8 +1246,13 @@ pub fn run(a: ExperimentArgs) -> Result<()> {
                 spec.cell_dir(c).display()
             ),
             CellState::Partial { reached } => println!(
-                "resume {}: stopped at {reached} of {} steps (continues from its last resume point in {})",
+                "resume {}: {} at {reached} of {} steps (continues from its last resume point in {})",
                 spec.cell_id(c),
+                if final_checkpoint(&spec.cell_dir(c)).exists() {
+                    "finished a smaller budget"
+                } else {
+                    "stopped"
+                },
                 c.steps,
                 spec.cell_dir(c).display()
             ),
@@ -1556,6 +1607,14 @@ mod tests {
                 "pick-cube.rlif",
             ),
             (SMALL.replace("seeds = [0, 1]", "seeds = [0, 0]"), "repeat"),
+            (
+                format!("{SMALL}[value_distribution]\nstages = [200, 9000]\n"),
+                "[value_distribution] stages [200, 9000]",
+            ),
+            (
+                format!("{SMALL}[value_distribution]\nstages = [400, 200]\n"),
+                "ascending",
+            ),
         ];
         for (i, (text, needle)) in bad.iter().enumerate() {
             let f = write(&format!("bad{i}"), text);

@@ -53,6 +53,10 @@ pub struct TrainOptions {
     /// step; the observation normalisation is fitted to them and IBRL pre-trains its BC
     /// policy on them there.
     pub demos: Option<PathBuf>,
+    /// Env steps at which the whole agent is also saved as `checkpoints/step_<N>.safetensors`
+    /// (critics included: the value distribution at stages of training). Kept last: it
+    /// changes nothing of the run, and [`options_fingerprint`] leaves it out.
+    pub snapshots: Vec<u64>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -331,6 +335,70 @@ pub fn evaluate_checkpoint(
     (mode, weights): (Mode, EvalWeights),
     trace: Option<&mut dyn Write>,
 ) -> Result<EvalReport> {
+    let (agent, task, spread) = load_agent(run, ck, weights)?;
+    let setup = EvalSetup {
+        task,
+        spread,
+        seed,
+        trials,
+        disturb,
+        mode,
+    };
+    evaluate_with(&agent, &setup, trace)
+}
+
+/// The first observation of evaluation episodes `0..n` of `seed` (their resets alone): the
+/// fixed states the value distribution is read at, the same for every stage and run.
+pub fn start_observations(
+    task: TaskId,
+    spread: Spread,
+    seed: u64,
+    n: u32,
+) -> Result<Vec<Vec<f32>>> {
+    let mut cfg = EnvConfig::new(task, seed);
+    cfg.spread = spread;
+    cfg.reward = RewardMode::Sparse;
+    let mut env = Env::new(cfg)?;
+    (0..n)
+        .map(|i| {
+            env.set_next_episode(u64::from(i));
+            Ok(env.reset().to_vec())
+        })
+        .collect()
+}
+
+/// Every critic's atoms at a state and the policy's action there, and their readout.
+pub type StateValues = (Vec<f32>, agents::CriticReadout);
+
+/// What checkpoint `ck` of `run` makes of each of `states` with its deterministic action
+/// there (the evaluation's weights): every critic's atoms (`Agent::critic_atoms_at`) and
+/// their readout. Also the agent's configuration (atoms per critic, tau_th).
+pub fn value_distribution(
+    run: &Path,
+    ck: &Path,
+    states: &[Vec<f32>],
+) -> Result<(AgentConfig, Vec<StateValues>)> {
+    let (agent, task, _) = load_agent(run, ck, EvalWeights::Averaged)?;
+    let mut policy = snapshot_policy(&agent, 0, Mode::Eval)?;
+    let mut action = vec![0.0f32; task.spec().action.dim()];
+    let a = agent.config().act_dim;
+    let out = states
+        .iter()
+        .map(|obs| {
+            let d = policy.act(obs, Mode::Eval)?;
+            to_env_action(&d, &mut action);
+            Ok((
+                agent.critic_atoms_at(obs, &action[..a])?,
+                agent.critic_readout(obs, &action[..a])?,
+            ))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok((agent.config().clone(), out))
+}
+
+/// The agent of checkpoint `ck` of `run` as its `config.toml` and the checkpoint describe it,
+/// with the run's task and layout.
+fn load_agent(run: &Path, ck: &Path, weights: EvalWeights) -> Result<(Agent, TaskId, Spread)> {
     let cfg_path = run.join("config.toml");
     let text = std::fs::read_to_string(&cfg_path)
         .with_context(|| format!("reading {}", cfg_path.display()))?;
@@ -361,15 +429,7 @@ pub fn evaluate_checkpoint(
     agent
         .load(ck)
         .with_context(|| format!("loading {}", ck.display()))?;
-    let setup = EvalSetup {
-        task,
-        spread,
-        seed,
-        trials,
-        disturb,
-        mode,
-    };
-    evaluate_with(&agent, &setup, trace)
+    Ok((agent, task, spread))
 }
 
 fn evaluate(
@@ -729,7 +789,10 @@ fn options_fingerprint(opt: &TrainOptions) -> String {
     let mut o = opt.clone();
     o.out = PathBuf::new();
     o.resume = false;
-    format!("{o:?}")
+    // Snapshots change nothing of the run; without them the text is that of the resume
+    // points written before they existed.
+    o.snapshots = Vec::new();
+    format!("{o:?}").replace(", snapshots: []", "")
 }
 
 /// The steps the run in `out` was last asked for (its config.toml's `[train] steps`): a
@@ -1153,6 +1216,12 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                     updates += 1;
                 }
             }
+        }
+        if opt.snapshots.contains(&steps) {
+            std::fs::create_dir_all(&ck_dir)?;
+            learner
+                .agent
+                .save(&ck_dir.join(format!("step_{steps:08}.safetensors")))?;
         }
         if steps % opt.eval_every == 0 || steps == opt.steps {
             let (sr, vr, len) = evaluate(

@@ -301,6 +301,10 @@ struct TrainArgs {
     /// layout and reward.
     #[arg(long, value_name = "DIR")]
     demos: Option<PathBuf>,
+    /// In-process: env steps at which the whole agent (critics included) is also kept as
+    /// checkpoints/step_<N>.safetensors, e.g. `--snapshots 2000,10000,20000`.
+    #[arg(long, value_delimiter = ',', value_name = "STEPS")]
+    snapshots: Vec<u64>,
     /// Agent settings in TOML, applied after `--config` (repeatable), e.g. `--agent 'critics = 5'`.
     #[arg(long = "agent", value_name = "TOML")]
     agent_overrides: Vec<String>,
@@ -650,6 +654,12 @@ fn resolve_config(a: &TrainArgs) -> Result<(shm_schema::config::RunConfig, PathB
 
 /// `gains train`: the five processes under the supervisor, then an evaluation.
 fn train(a: TrainArgs) -> Result<()> {
+    if !a.snapshots.is_empty() {
+        anyhow::bail!(
+            "--snapshots is for --in-process runs; a multi-process learner keeps one every \
+             [learner] snapshot_every_steps"
+        );
+    }
     let (cfg, out) = resolve_config(&a)?;
     // The keyboard operator draws on this terminal; it is put back as it was when the run
     // ends, even if the teleop was killed outright in raw mode.
@@ -976,8 +986,15 @@ fn train_in_process(a: TrainArgs) -> Result<()> {
             .map(std::path::absolute)
             .transpose()
             .context("--demos")?,
+        snapshots: a.snapshots.clone(),
     };
     validate::at_least_one("--steps", opt.steps)?;
+    if let Some(s) = opt.snapshots.iter().find(|&&s| s == 0 || s > opt.steps) {
+        anyhow::bail!(
+            "--snapshots {s}: each must be an env step in 1..={}",
+            opt.steps
+        );
+    }
     validate::agent(&opt.agent, task, &out, false)?;
     if let Some(d) = &opt.demos {
         demos::load_for(d, task, opt.spread.name(), demos::reward_name(opt.reward))?;

@@ -80,6 +80,8 @@ pub struct Curves<'a> {
     pub subtitle: &'a str,
     pub x_label: &'a str,
     pub y_label: &'a str,
+    /// Lower end of the y axis (`None`: 0).
+    pub y_min: Option<f64>,
     /// Upper end of the y axis (`None`: the data's maximum, mean + std, with headroom).
     pub y_max: Option<f64>,
     pub panels: &'a [Panel],
@@ -203,6 +205,7 @@ fn draw_curves<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, f: &Curves) -> 
     for (area, panel) in areas.iter().zip(f.panels) {
         let pts = || panel.series.iter().flat_map(|s| &s.points);
         let x_max = pts().map(|p| p.0).fold(1.0, f64::max);
+        let y_min = f.y_min.unwrap_or(0.0);
         let y_max = f.y_max.unwrap_or_else(|| {
             let m = pts().map(|p| p.1 + p.2).fold(0.0, f64::max);
             if m > 0.0 { m * 1.1 } else { 1.0 }
@@ -212,7 +215,7 @@ fn draw_curves<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, f: &Curves) -> 
             .margin(12)
             .x_label_area_size(48)
             .y_label_area_size(62)
-            .build_cartesian_2d(0f64..x_max, 0f64..y_max)
+            .build_cartesian_2d(0f64..x_max, y_min..y_max)
             .map_err(err)?;
         chart
             .configure_mesh()
@@ -226,6 +229,8 @@ fn draw_curves<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, f: &Curves) -> 
             .x_label_formatter(&|x| {
                 if x_max >= 2000.0 {
                     format!("{}k", (x / 100.0).round() / 10.0)
+                } else if x_max <= 1.0 {
+                    format!("{x:.1}")
                 } else {
                     format!("{x:.0}")
                 }
@@ -244,7 +249,7 @@ fn draw_curves<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, f: &Curves) -> 
                     s.points
                         .iter()
                         .rev()
-                        .map(|&(x, m, sd)| (x, (m - sd).max(0.0))),
+                        .map(|&(x, m, sd)| (x, (m - sd).max(y_min))),
                 );
                 chart
                     .draw_series(std::iter::once(Polygon::new(

@@ -582,6 +582,7 @@ pub fn write(spec: &Spec) -> Result<String> {
                 subtitle: &sub,
                 x_label: "environment steps",
                 y_label: m.y_label,
+                y_min: None,
                 y_max: m.y_max,
                 panels: &panels[mi],
             },
@@ -714,6 +715,9 @@ pub fn write(spec: &Spec) -> Result<String> {
     }
     if let Some(trials) = spec.disturb_trials {
         robustness_section(spec, &groups, &style, trials, &bar_sub, &mut md)?;
+    }
+    if spec.trains && spec.value_distribution.is_some() {
+        value_distribution_section(spec, &groups, &style, &mut md)?;
     }
     if !spec.trains {
         return finish(spec, md, runs.len(), cells.len());
@@ -871,6 +875,167 @@ fn robustness_section(
             groups: &bars,
         },
     )
+}
+
+/// The paper's "Distributional Q-value Estimates at Different Stages of Training": at each
+/// stage's snapshot (`checkpoints/step_<N>.safetensors`), every critic's atoms at fixed states
+/// (the first observations of evaluation episodes of one seed, the same for every run) with
+/// the policy's deterministic action there, sorted into quantile functions; mean ± std over
+/// seeds and states, a panel per method/variant and stage. Also `curves/value-distribution.csv`
+/// (every atom) and a table of the actor's Q and the pessimistic score per stage.
+fn value_distribution_section(
+    spec: &Spec,
+    groups: &Groups,
+    style: &Style,
+    md: &mut String,
+) -> Result<()> {
+    let vd = spec
+        .value_distribution
+        .as_ref()
+        .expect("checked by the caller");
+    let n_states = vd.states.unwrap_or(4);
+    let mut csv = String::from("task,method,variant,seed,stage,state,critic,k,tau,atom\n");
+    let _ = writeln!(
+        md,
+        "## Value distribution at stages of training\n\nEvery critic's atoms, sorted, at {n_states} \
+         fixed states (the first observations of evaluation episodes 0–{} of one evaluation \
+         seed per task) with the policy's deterministic action there, from the snapshot each \
+         run keeps at the stage; mean ± std over seeds and states. Q: the actor's (min over \
+         critics of the atoms' mean); score: pessimistic exploration's (atoms with τ ≤ τ_th).\n\n\
+         | task | method | variant | env steps | Q | score | lowest atom | highest atom |\n\
+         |---|---|---|---|---|---|---|---|",
+        n_states - 1
+    );
+    let mut panels = Vec::new();
+    for ((ti, key), rs) in groups {
+        if rs
+            .first()
+            .is_none_or(|r| !r.cell.method.algorithm().has_critics())
+        {
+            continue;
+        }
+        let task = spec.tasks[*ti];
+        let spread = simhost::Spread::Standard;
+        let states = crate::inprocess::start_observations(task, spread, rs[0].eval_seed, n_states)?;
+        let (method, variant) = (spec.methods[key.0].as_str(), &spec.variants[key.1].name);
+        for &stage in &vd.stages {
+            // Per critic and atom: the sorted values over runs x states.
+            let mut per: Vec<Vec<Vec<f64>>> = Vec::new();
+            let (mut q, mut lo, mut min, mut max) = (vec![], vec![], vec![], vec![]);
+            for r in rs {
+                let dir = spec.cell_dir(&r.cell);
+                let ck = dir
+                    .join("checkpoints")
+                    .join(format!("step_{stage:08}.safetensors"));
+                if !ck.exists() {
+                    bail!(
+                        "{}: no snapshot at {stage} env steps ({}): the run was trained without \
+                         [value_distribution] stages; move it aside and run the experiment again",
+                        spec.cell_id(&r.cell),
+                        ck.display()
+                    );
+                }
+                let (cfg, read) = crate::inprocess::value_distribution(&dir, &ck, &states)?;
+                let k = cfg.atoms();
+                let run_q = |f: fn(&agents::CriticReadout) -> f32| {
+                    read.iter().map(|(_, x)| f64::from(f(x))).sum::<f64>() / read.len() as f64
+                };
+                q.push(run_q(|x| x.q));
+                lo.push(run_q(|x| x.lower_tail));
+                for (si, (atoms, _)) in read.iter().enumerate() {
+                    min.push(atoms.iter().copied().fold(f32::INFINITY, f32::min).into());
+                    max.push(
+                        atoms
+                            .iter()
+                            .copied()
+                            .fold(f32::NEG_INFINITY, f32::max)
+                            .into(),
+                    );
+                    for (m, c) in atoms.chunks_exact(k).enumerate() {
+                        let mut sorted = c.to_vec();
+                        sorted.sort_by(f32::total_cmp);
+                        if per.len() <= m {
+                            per.push(vec![Vec::new(); k]);
+                        }
+                        for (j, &z) in sorted.iter().enumerate() {
+                            per[m][j].push(f64::from(z));
+                            let _ = writeln!(
+                                csv,
+                                "{},{method},{variant},{},{stage},{si},{},{j},{:.4},{z:.4}",
+                                task.name(),
+                                r.cell.seed,
+                                m + 1,
+                                (2 * j + 1) as f64 / (2 * k) as f64
+                            );
+                        }
+                    }
+                }
+            }
+            let ms = |v: &[f64]| fmt_ms(mean_std(v), 2);
+            let _ = writeln!(
+                md,
+                "| {} | {method} | {variant} | {stage} | {} | {} | {} | {} |",
+                task.name(),
+                ms(&q),
+                ms(&lo),
+                ms(&min),
+                ms(&max)
+            );
+            let series = per
+                .iter()
+                .enumerate()
+                .map(|(m, atoms)| {
+                    let k = atoms.len();
+                    plot::Series {
+                        label: format!("critic {}", m + 1),
+                        color: VARIANT_COLORS[m % VARIANT_COLORS.len()],
+                        dashed: m > 0,
+                        points: atoms
+                            .iter()
+                            .enumerate()
+                            .map(|(j, v)| {
+                                let (mean, sd) = mean_std(v);
+                                ((2 * j + 1) as f64 / (2 * k) as f64, mean, sd)
+                            })
+                            .collect(),
+                    }
+                })
+                .collect();
+            panels.push(plot::Panel {
+                title: format!("{} {}: {stage} steps", task.name(), style.label(*key)),
+                series,
+            });
+        }
+    }
+    md.push('\n');
+    crate::runfolder::write_nofollow(&spec.out.join("curves").join("value-distribution.csv"), csv)?;
+    let lows = panels
+        .iter()
+        .flat_map(|p| &p.series)
+        .flat_map(|s| &s.points)
+        .map(|p| p.1 - p.2)
+        .fold(0.0, f64::min);
+    plot::curves(
+        &spec.out.join("plots").join("value-distribution"),
+        &plot::Curves {
+            title: "Value distribution at stages of training",
+            subtitle: &format!(
+                "{}: each critic's sorted atoms at {n_states} fixed states, mean ± std over seeds and states",
+                spec.name
+            ),
+            x_label: "quantile fraction τ",
+            y_label: "return atom",
+            y_min: Some(lows * 1.1),
+            y_max: None,
+            panels: &panels,
+        },
+    )?;
+    let _ = writeln!(
+        md,
+        "![value distribution](plots/value-distribution.png) ([SVG](plots/value-distribution.svg); \
+         every atom: `curves/value-distribution.csv`)\n"
+    );
+    Ok(())
 }
 
 #[cfg(test)]

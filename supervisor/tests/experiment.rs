@@ -103,6 +103,30 @@ fn an_experiment_runs_its_grid_reports_and_a_second_run_trains_nothing() {
     );
     assert!(md.contains("disjoint"), "{md}");
     non_empty(&out.join("curves/pick-cube.csv"));
+    // The value distribution: each run kept its agent at the stages, and every atom of both
+    // critics (GAINS: 2 x 25; HIL-SERL: 2 scalar critics) at 2 states is in the CSV.
+    for c in CELLS {
+        for stage in [100, 300] {
+            let ck = out
+                .join("runs")
+                .join(c)
+                .join(format!("checkpoints/step_{stage:08}.safetensors"));
+            assert!(ck.is_file(), "{}", ck.display());
+        }
+    }
+    let vd = std::fs::read_to_string(out.join("curves/value-distribution.csv")).unwrap();
+    let rows = |m: &str| vd.lines().filter(|l| l.contains(&format!(",{m},"))).count();
+    assert_eq!(
+        rows("gains"),
+        2 * 2 * 2 * 2 * 25,
+        "seeds x stages x states x critics x atoms"
+    );
+    assert_eq!(rows("hil-serl"), 2 * 2 * 2 * 2);
+    assert!(
+        md.contains("## Value distribution")
+            && md.contains("| pick-cube | gains | default | 300 |"),
+        "{md}"
+    );
     for p in [
         "success",
         "violations",
@@ -110,6 +134,7 @@ fn an_experiment_runs_its_grid_reports_and_a_second_run_trains_nothing() {
         "intervention",
         "final_success",
         "total_violations",
+        "value-distribution",
     ] {
         let png = out.join(format!("plots/{p}.png"));
         non_empty(&png);

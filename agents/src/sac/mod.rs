@@ -352,24 +352,7 @@ impl Agent {
     /// critics of the mean of the atoms with tau <= tau_th). Scalar critics: both are the
     /// minimum over the critics.
     pub fn critic_readout(&self, obs: &[f32], act: &[f32]) -> Result<CriticReadout, Error> {
-        let (o, a) = (self.cfg.obs_dim, self.cfg.act_dim);
-        if obs.len() != o || act.len() != a {
-            return Err(Error::Input(format!(
-                "critic readout: obs {} / act {} for obs_dim {o} / act_dim {a}",
-                obs.len(),
-                act.len()
-            )));
-        }
-        if self.nets.critics.is_empty() {
-            return Err(Error::Config("method has no critics".into()));
-        }
-        let mut s = Vec::with_capacity(o);
-        self.cfg.normalize_obs(obs, &mut s);
-        let s = Tensor::from_vec(s, (1, o), &Device::Cpu)?;
-        let a_t = Tensor::from_slice(act, (1, a), &Device::Cpu)?;
-        let z = critic_atoms(&self.nets.critics, &s, &a_t)?
-            .flatten_all()?
-            .to_vec1::<f32>()?;
+        let z = self.critic_atoms_at(obs, act)?;
         let k = self.cfg.atoms();
         let (mut q, mut lo, mut sum) = (f32::INFINITY, f32::INFINITY, 0.0f32);
         let mut lanes = Vec::new();
@@ -412,6 +395,30 @@ impl Agent {
             mean: sum / self.nets.critics.len() as f32,
             target,
         })
+    }
+
+    /// Every critic's atoms at (`obs`, `act`) (raw observation, continuous part `act_dim`),
+    /// critic after critic, each in its heads' order (`atoms()` of them; one for scalar
+    /// critics): the value distribution `gains report` draws.
+    pub fn critic_atoms_at(&self, obs: &[f32], act: &[f32]) -> Result<Vec<f32>, Error> {
+        let (o, a) = (self.cfg.obs_dim, self.cfg.act_dim);
+        if obs.len() != o || act.len() != a {
+            return Err(Error::Input(format!(
+                "critic readout: obs {} / act {} for obs_dim {o} / act_dim {a}",
+                obs.len(),
+                act.len()
+            )));
+        }
+        if self.nets.critics.is_empty() {
+            return Err(Error::Config("method has no critics".into()));
+        }
+        let mut s = Vec::with_capacity(o);
+        self.cfg.normalize_obs(obs, &mut s);
+        let s = Tensor::from_vec(s, (1, o), &Device::Cpu)?;
+        let a_t = Tensor::from_slice(act, (1, a), &Device::Cpu)?;
+        Ok(critic_atoms(&self.nets.critics, &s, &a_t)?
+            .flatten_all()?
+            .to_vec1::<f32>()?)
     }
 
     /// The inference copy of the current weights (what the learner publishes).
