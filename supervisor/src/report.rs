@@ -219,6 +219,14 @@ impl Run {
         if den > 0.0 { num / den } else { f64::NAN }
     }
 
+    /// Seconds the run took, evaluations included (eval.csv's last `wall_s`).
+    pub fn wall_s(&self) -> f64 {
+        self.eval
+            .last()
+            .and_then(|r| r.get("wall_s").copied())
+            .unwrap_or(f64::NAN)
+    }
+
     pub fn final_episode_len(&self) -> f64 {
         self.eval
             .last()
@@ -274,6 +282,16 @@ pub fn check_seeds_disjoint(runs: &[RunSeeds]) -> Result<()> {
         }
     }
     Ok(())
+}
+
+fn median(v: &[f64]) -> f64 {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    match s.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => s[n / 2],
+        n => (s[n / 2 - 1] + s[n / 2]) / 2.0,
+    }
 }
 
 fn mean_std(v: &[f64]) -> (f64, f64) {
@@ -638,9 +656,9 @@ pub fn write(spec: &Spec) -> Result<String> {
     for (ti, task) in spec.tasks.iter().enumerate() {
         let _ = writeln!(
             md,
-            "## {} ({} env steps, evaluated every {})\n\n| method | variant | seeds | final success % | paper % | \
+            "## {} ({} env steps, evaluated every {})\n\n| method | variant | seeds | final success % | median | paper % | \
              steps to 90 % | total training violations | paper | intervention ratio | episode \
-             length |\n|---|---|---|---|---|---|---|---|---|---|",
+             length | wall time (s) |\n|---|---|---|---|---|---|---|---|---|---|---|---|",
             task.name(),
             spec.steps_for(*task),
             spec.eval_every_for(*task)
@@ -654,6 +672,8 @@ pub fn write(spec: &Spec) -> Result<String> {
             let (method, variant) = (spec.methods[key.0].as_str(), &spec.variants[key.1].name);
             let col = |f: fn(&Run) -> f64| rs.iter().map(|r| f(r)).collect::<Vec<_>>();
             let fs = mean_std(&col(Run::final_success));
+            let fs_median = median(&col(Run::final_success));
+            let wall = mean_std(&col(Run::wall_s));
             let vs = mean_std(&col(Run::total_violations));
             let ir = mean_std(&col(Run::intervention_ratio));
             let len = mean_std(&col(Run::final_episode_len));
@@ -676,14 +696,15 @@ pub fn write(spec: &Spec) -> Result<String> {
             let opt = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v}"));
             let _ = writeln!(
                 md,
-                "| {method} | {variant} | {} | {} | {} | {s90} | {} | {} | {} | {} |",
+                "| {method} | {variant} | {} | {} | {fs_median:.1} | {} | {s90} | {} | {} | {} | {} | {} |",
                 rs.len(),
                 fmt_ms(fs, 1),
                 opt(paper),
                 fmt_ms(vs, 1),
                 opt(paper_v),
                 fmt_ms(ir, 3),
-                fmt_ms(len, 1)
+                fmt_ms(len, 1),
+                fmt_ms(wall, 0)
             );
             sb.push(plot::Bar {
                 label: style.label(*key),
@@ -1064,6 +1085,13 @@ mod tests {
         same.evals = vec![(7, 100)];
         let e = check_seeds_disjoint(&[same]).unwrap_err().to_string();
         assert!(e.contains("not disjoint"), "{e}");
+    }
+
+    #[test]
+    fn the_median_of_odd_and_even_counts() {
+        assert_eq!(median(&[85.0, 99.0, 87.0]), 87.0);
+        assert_eq!(median(&[4.0, 1.0, 3.0, 2.0]), 2.5);
+        assert!(median(&[]).is_nan());
     }
 
     #[test]
