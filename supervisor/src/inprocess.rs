@@ -1327,7 +1327,7 @@ fn write_config(opt: &TrainOptions, agent: &AgentConfig) -> Result<()> {
     let train = format!(
         "[train]\nmode = \"in-process\"\ntask = \"{}\"\nmethod = \"{}\"\nseed = {}\nsteps = {}\n\
          reward = \"{:?}\"\nspread = \"{}\"\noperator = \"{}\"\nwarmup = {}\nutd = {}\neval_every = {}\n\
-         eval_trials = {}\nsync_every = {}\nobs_norm = {}\n{}\n[agent]\n",
+         eval_trials = {}\nsync_every = {}\nobs_norm = {}\n{}\n",
         opt.task,
         opt.method.as_str(),
         opt.seed,
@@ -1352,8 +1352,14 @@ fn write_config(opt: &TrainOptions, agent: &AgentConfig) -> Result<()> {
             toml::Value::String(d.display().to_string())
         )),
     );
+    // The simulated operator's overrides (`--operator-sim`), where there are any.
+    let sim = if opt.teleop.sim == shm_schema::config::SimOperatorOverrides::default() {
+        String::new()
+    } else {
+        format!("[teleop.sim]\n{}\n", toml::to_string(&opt.teleop.sim)?)
+    };
     let path = opt.out.join("config.toml");
-    std::fs::write(&path, train + &agent.to_toml_string()?)
+    std::fs::write(&path, train + &sim + "[agent]\n" + &agent.to_toml_string()?)
         .with_context(|| format!("writing {}", path.display()))
 }
 

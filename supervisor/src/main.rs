@@ -301,6 +301,10 @@ struct TrainArgs {
     /// layout and reward.
     #[arg(long, value_name = "DIR")]
     demos: Option<PathBuf>,
+    /// `[teleop.sim]` overrides of a simulated operator in TOML (repeatable), e.g.
+    /// `--operator-sim 'stall_steps = 20'` (docs/operators.md lists the keys).
+    #[arg(long = "operator-sim", value_name = "TOML")]
+    operator_sim: Vec<String>,
     /// In-process: env steps at which the whole agent (critics included) is also kept as
     /// checkpoints/step_<N>.safetensors, e.g. `--snapshots 2000,10000,20000`.
     #[arg(long, value_delimiter = ',', value_name = "STEPS")]
@@ -594,6 +598,7 @@ fn resolve_config(a: &TrainArgs) -> Result<(shm_schema::config::RunConfig, PathB
     if let Some(h) = a.hold {
         cfg.teleop.hold = h;
     }
+    with_sim_flags(&mut cfg.teleop.sim, &a.operator_sim)?;
     if let Some(w) = a.warmup {
         cfg.learner.warmup = w;
     }
@@ -916,6 +921,33 @@ fn status(a: StatusArgs) -> Result<()> {
     Ok(())
 }
 
+/// `--operator-sim TOML`s applied in order onto `[teleop.sim]` (unknown keys refused).
+fn with_sim_flags(
+    sim: &mut shm_schema::config::SimOperatorOverrides,
+    flags: &[String],
+) -> Result<()> {
+    for f in flags {
+        let o: shm_schema::config::SimOperatorOverrides =
+            toml::from_str(f).with_context(|| format!("--operator-sim {f:?}"))?;
+        macro_rules! take {
+            ($($k:ident),*) => {$( if o.$k.is_some() { sim.$k = o.$k; } )*};
+        }
+        take!(
+            stall_steps,
+            delay_median_s,
+            delay_sigma,
+            delay_judge_s,
+            lapse_p,
+            lapse_min_s,
+            lapse_max_s,
+            min_hold,
+            max_hold,
+            recover_gain
+        );
+    }
+    Ok(())
+}
+
 fn newest_run(root: &std::path::Path) -> Result<PathBuf> {
     let mut best: Option<(std::time::SystemTime, PathBuf)> = None;
     for e in std::fs::read_dir(root).with_context(|| format!("reading {}", root.display()))? {
@@ -957,11 +989,15 @@ fn train_in_process(a: TrainArgs) -> Result<()> {
         steps: a.steps.unwrap_or(20_000),
         reward: reward_mode(a.reward.unwrap_or(RewardArg::Sparse)),
         spread,
-        teleop: shm_schema::config::TeleopSection {
-            operator: a.operator.unwrap_or(OperatorArg::Rule).name(),
-            patience: a.patience.unwrap_or(5),
-            hold: a.hold.unwrap_or(10),
-            ..Default::default()
+        teleop: {
+            let mut t = shm_schema::config::TeleopSection {
+                operator: a.operator.unwrap_or(OperatorArg::Rule).name(),
+                patience: a.patience.unwrap_or(5),
+                hold: a.hold.unwrap_or(10),
+                ..Default::default()
+            };
+            with_sim_flags(&mut t.sim, &a.operator_sim)?;
+            t
         },
         warmup: a.warmup.unwrap_or(500),
         utd: a.utd.unwrap_or(2),
@@ -996,6 +1032,11 @@ fn train_in_process(a: TrainArgs) -> Result<()> {
         );
     }
     validate::agent(&opt.agent, task, &out, false)?;
+    // The operator's parts, before the run folder is claimed.
+    teleop::check_config(&shm_schema::config::RunConfig {
+        teleop: opt.teleop.clone(),
+        ..Default::default()
+    })?;
     if let Some(d) = &opt.demos {
         demos::load_for(d, task, opt.spread.name(), demos::reward_name(opt.reward))?;
     }

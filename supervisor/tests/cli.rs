@@ -345,3 +345,34 @@ fn a_bad_operator_placement_or_spread_in_the_config_is_refused_before_anything_s
         );
     }
 }
+
+#[test]
+fn operator_sim_flags_are_checked_before_any_run_folder_is_made() {
+    let dir = empty_dir("bad-sim-flag");
+    for (flag, needles) in [
+        ("stal = 3", &["--operator-sim", "stal"][..]),
+        ("stall_steps = 0", &["stall_steps = 0"][..]),
+        ("recover_gain = -1", &["recover_gain = -1"][..]),
+    ] {
+        for in_process in [true, false] {
+            let run = dir.join("run");
+            let mut cmd = gains();
+            cmd.arg("train");
+            if in_process {
+                cmd.arg("--in-process");
+            }
+            let out = cmd
+                .args(["--operator", "sim-inconsistent", "--steps", "10", "--quiet"])
+                .args(["--operator-sim", flag, "--out"])
+                .arg(&run)
+                .output()
+                .unwrap();
+            assert_fails_saying(&out, needles);
+            assert!(
+                !run.exists(),
+                "{flag} (in-process {in_process}) made {}",
+                run.display()
+            );
+        }
+    }
+}
