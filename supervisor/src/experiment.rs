@@ -155,6 +155,10 @@ struct VariantDecl {
     ablation: toml::Table,
     /// Another automated operator than the experiment's, for this variant's cells.
     operator: Option<String>,
+    /// `[teleop.sim]` overrides of the simulated operator for this variant's cells
+    /// (`train --operator-sim`).
+    #[serde(default)]
+    operator_sim: shm_schema::config::SimOperatorOverrides,
 }
 
 #[derive(Deserialize)]
@@ -190,6 +194,8 @@ pub struct Variant {
     pub overrides: toml::Table,
     /// The variant's operator (`None`: the experiment's).
     pub operator: Option<String>,
+    /// Its simulated operator's overrides (default: none).
+    pub operator_sim: shm_schema::config::SimOperatorOverrides,
 }
 
 impl Variant {
@@ -497,6 +503,7 @@ impl Spec {
                 methods: vm,
                 overrides,
                 operator: v.operator.clone(),
+                operator_sim: v.operator_sim.clone(),
             });
         }
         if variants.is_empty() {
@@ -506,6 +513,7 @@ impl Spec {
                 methods: None,
                 overrides: toml::Table::new(),
                 operator: None,
+                operator_sim: Default::default(),
             });
         }
         let mut demos = std::collections::HashMap::new();
@@ -763,6 +771,9 @@ impl Spec {
         if !v.overrides.is_empty() {
             kv("--agent", v.agent_toml()?);
         }
+        if v.operator_sim != Default::default() {
+            kv("--operator-sim", toml::to_string(&v.operator_sim)?);
+        }
         kv("--out", self.cell_dir(c).display().to_string());
         a.push("--json".into());
         Ok(a)
@@ -772,10 +783,12 @@ impl Spec {
 // ---------------------------------------------------------------------------------------
 // The state of a cell's run folder.
 
-/// The `[train]` section of an in-process run's config.toml and its `[agent]` table.
+/// The `[train]` section of an in-process run's config.toml, its `[agent]` table and its
+/// simulated operator's overrides (`[teleop.sim]`, default where absent).
 pub struct RunConfig {
     pub train: toml::Table,
     pub agent: toml::Table,
+    pub sim: shm_schema::config::SimOperatorOverrides,
 }
 
 pub fn read_run_config(dir: &Path) -> Result<RunConfig> {
@@ -798,7 +811,14 @@ pub fn read_run_config(dir: &Path) -> Result<RunConfig> {
         .and_then(|v| v.as_table())
         .with_context(|| format!("{} has no [agent] section", p.display()))?
         .clone();
-    Ok(RunConfig { train, agent })
+    let sim = match t.get("teleop").and_then(|v| v.get("sim")) {
+        Some(v) => v
+            .clone()
+            .try_into()
+            .with_context(|| format!("{}: [teleop.sim]", p.display()))?,
+        None => Default::default(),
+    };
+    Ok(RunConfig { train, agent, sim })
 }
 
 /// Whether `have` holds every key of `want` with an equal value (floats to 1e-9).
@@ -870,6 +890,13 @@ pub fn config_differences(spec: &Spec, c: &Cell, cfg: &RunConfig) -> Vec<String>
             n.map_or("missing".into(), |v| v.to_string()),
             c.steps
         )),
+    }
+    let want_sim = &spec.variants[c.variant].operator_sim;
+    if cfg.sim != *want_sim {
+        d.push(format!(
+            "[teleop.sim] {:?} (the experiment: {want_sim:?})",
+            cfg.sim
+        ));
     }
     let op = s("operator").unwrap_or_default();
     let op_kind = if op.starts_with("rule") { "rule" } else { &op };
@@ -1553,6 +1580,7 @@ mod tests {
         let cfg = RunConfig {
             train: toml::Table::new(),
             agent: toml::Table::new(),
+            sim: Default::default(),
         };
         let diff = config_differences(&s, &s.cells()[0], &cfg);
         assert!(
@@ -1624,6 +1652,35 @@ mod tests {
     }
 
     #[test]
+    fn a_variants_operator_overrides_reach_its_cells() {
+        let f = write(
+            "opsim",
+            &SMALL.replace(
+                "name = \"nopess\"\n",
+                "name = \"nopess\"\noperator_sim = { stall_steps = 15, recover_gain = 0.05 }\n",
+            ),
+        );
+        let s = Spec::load(&f, false, None).unwrap();
+        let cells = s.cells();
+        let args_of = |v: &str| {
+            let c = cells
+                .iter()
+                .find(|c| s.variants[c.variant].name == v)
+                .unwrap();
+            s.train_args(c).unwrap()
+        };
+        assert!(!args_of("paper").iter().any(|a| a == "--operator-sim"));
+        let a = args_of("nopess");
+        let at = a.iter().position(|x| x == "--operator-sim").unwrap();
+        let o: shm_schema::config::SimOperatorOverrides = toml::from_str(&a[at + 1]).unwrap();
+        assert_eq!((o.stall_steps, o.recover_gain), (Some(15), Some(0.05)));
+        // As the trainer writes them back ([teleop.sim] in config.toml), they compare equal.
+        let back: shm_schema::config::SimOperatorOverrides =
+            toml::from_str(&toml::to_string(&o).unwrap()).unwrap();
+        assert_eq!(back, o);
+    }
+
+    #[test]
     fn progress_lines_of_the_trainer_parse() {
         let l = "steps    200  updates    400  train return    0.00 succ   0 %  eval success  45.0 %  violations   0.0 %  len  50.0      3 s  (critic 0.1)";
         assert_eq!(parse_progress(l), Some((200, Some(45.0))));
@@ -1645,11 +1702,13 @@ mod tests {
             )
             .unwrap(),
             agent: toml::from_str("polyak_tau = 0.005\npolicy_average = 0.0\n").unwrap(),
+            sim: Default::default(),
         };
         assert!(config_differences(&s, c, &cfg).is_empty());
         let other = RunConfig {
             train: cfg.train.clone(),
             agent: toml::from_str("polyak_tau = 0.01\npolicy_average = 0.0\n").unwrap(),
+            sim: Default::default(),
         };
         let d = config_differences(&s, c, &other);
         assert_eq!(d.len(), 1, "{d:?}");
@@ -1661,6 +1720,7 @@ mod tests {
             RunConfig {
                 train,
                 agent: cfg.agent.clone(),
+                sim: Default::default(),
             }
         };
         assert!(config_differences(&s, c, &with_steps(400)).is_empty());
@@ -1669,5 +1729,13 @@ mod tests {
             d.len() == 1 && d[0].contains("[train] steps = 800"),
             "{d:?}"
         );
+        // Another simulated operator's overrides: another run.
+        let patient = RunConfig {
+            train: cfg.train.clone(),
+            agent: cfg.agent.clone(),
+            sim: toml::from_str("stall_steps = 15").unwrap(),
+        };
+        let d = config_differences(&s, c, &patient);
+        assert!(d.len() == 1 && d[0].contains("[teleop.sim]"), "{d:?}");
     }
 }
