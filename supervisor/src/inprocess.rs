@@ -789,10 +789,89 @@ fn options_fingerprint(opt: &TrainOptions) -> String {
     let mut o = opt.clone();
     o.out = PathBuf::new();
     o.resume = false;
-    // Snapshots change nothing of the run; without them the text is that of the resume
-    // points written before they existed.
+    // Snapshots change nothing of the run.
     o.snapshots = Vec::new();
-    format!("{o:?}").replace(", snapshots: []", "")
+    format!("{o:?}")
+}
+
+/// The leaves of a `{:?}` text of nested structs: `path.to.field` -> its value's text.
+fn debug_leaves(text: &str) -> std::collections::BTreeMap<String, String> {
+    let mut out = std::collections::BTreeMap::new();
+    let mut path: Vec<String> = Vec::new();
+    let b = text.as_bytes();
+    let mut i = text.find('{').map_or(b.len(), |p| p + 1);
+    while i < b.len() {
+        // `name: value`, `}` closing a struct, or separators.
+        match b[i] {
+            b'}' => {
+                path.pop();
+                i += 1;
+            }
+            b',' | b' ' => i += 1,
+            _ => {
+                let Some(colon) = text[i..].find(": ").map(|c| i + c) else {
+                    break;
+                };
+                let name = text[i..colon].trim().to_string();
+                let v = colon + 2;
+                // A nested struct: `Type { ...`.
+                let word_end = text[v..]
+                    .find(|c: char| !(c.is_alphanumeric() || c == '_'))
+                    .map_or(b.len(), |e| v + e);
+                if text[word_end..].starts_with(" {") && word_end > v {
+                    path.push(name);
+                    i = word_end + 2;
+                    continue;
+                }
+                // A leaf: up to the `,` or `}` at depth 0 (quotes, brackets, parens nest).
+                let (mut depth, mut j, mut quoted) = (0i32, v, false);
+                while j < b.len() {
+                    match b[j] {
+                        b'\\' if quoted => j += 1,
+                        b'"' => quoted = !quoted,
+                        b'[' | b'(' | b'{' if !quoted => depth += 1,
+                        b']' | b')' | b'}' if !quoted && depth > 0 => depth -= 1,
+                        b',' | b'}' if !quoted && depth == 0 => break,
+                        _ => {}
+                    }
+                    j += 1;
+                }
+                let key = path
+                    .iter()
+                    .chain(std::iter::once(&name))
+                    .cloned()
+                    .collect::<Vec<_>>();
+                out.insert(key.join("."), text[v..j].trim().to_string());
+                i = j;
+            }
+        }
+    }
+    out
+}
+
+/// Whether the options a resume point recorded (`run`) are the ones `given` now: every
+/// recorded field equal; a field the run's gains did not have yet is accepted at a neutral
+/// value (off, zero, none, empty: what the older gains did without it), so an upgrade does
+/// not strand a run. `Err` lists the differences.
+fn same_options(run: &str, given: &str) -> std::result::Result<(), Vec<String>> {
+    let (r, g) = (debug_leaves(run), debug_leaves(given));
+    let neutral = ["0.0", "0", "false", "None", "[]", "\"\""];
+    let mut diff: Vec<String> = r
+        .iter()
+        .filter(|(k, v)| g.get(*k) != Some(v))
+        .map(|(k, v)| {
+            format!(
+                "{k}: {v} in the run, {} now",
+                g.get(k).map_or("absent", String::as_str)
+            )
+        })
+        .collect();
+    diff.extend(
+        g.iter()
+            .filter(|(k, v)| !r.contains_key(*k) && !neutral.contains(&v.as_str()))
+            .map(|(k, v)| format!("{k}: {v} now, a setting the run's gains did not have")),
+    );
+    if diff.is_empty() { Ok(()) } else { Err(diff) }
 }
 
 /// The steps the run in `out` was last asked for (its config.toml's `[train] steps`): a
@@ -840,13 +919,12 @@ fn read_resume_point(opt: &TrainOptions) -> Result<Option<ResumePoint>> {
         steps: asked_steps(&opt.out)?,
         ..opt.clone()
     });
-    if p.options != given {
+    if let Err(diff) = same_options(&p.options, &given) {
         bail!(
             "--resume needs the options the run in {} was started with (see its config.toml); \
-             these differ:\n  run:   {}\n  given: {}",
+             these differ:\n  {}",
             opt.out.display(),
-            p.options,
-            given
+            diff.join("\n  ")
         );
     }
     Ok(Some(p))
@@ -1366,6 +1444,60 @@ fn write_config(opt: &TrainOptions, agent: &AgentConfig) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn options_compare_field_by_field_and_fields_added_since_are_accepted_when_neutral() {
+        let l = debug_leaves(
+            r#"A { x: 1, b: B { y: "a, b}", z: [1, 2] }, w: Some(C { d: 3 }), v: None }"#,
+        );
+        let want: Vec<(&str, &str)> = vec![
+            ("b.y", r#""a, b}""#),
+            ("b.z", "[1, 2]"),
+            ("v", "None"),
+            ("w", "Some(C { d: 3 })"),
+            ("x", "1"),
+        ];
+        assert_eq!(
+            l.iter()
+                .map(|(k, v)| (k.as_str(), v.as_str()))
+                .collect::<Vec<_>>(),
+            want
+        );
+        let run = "O { a: 1, s: S { k: 0.5 } }";
+        assert!(same_options(run, "O { a: 1, s: S { k: 0.5, new: 0.0 }, d: None }").is_ok());
+        let e = same_options(run, "O { a: 1, s: S { k: 0.5, new: 1.0 } }").unwrap_err();
+        assert!(e.len() == 1 && e[0].contains("s.new: 1.0"), "{e:?}");
+        let e = same_options(run, "O { a: 2, s: S { k: 0.5 } }").unwrap_err();
+        assert!(
+            e.len() == 1 && e[0].contains("a: 1 in the run, 2 now"),
+            "{e:?}"
+        );
+        // The trainer's own options: many leaves, equal to themselves.
+        let cfg = agent_config_for(TaskId::PickCube, Spread::Standard, Method::Gains, 0).unwrap();
+        let opt = TrainOptions {
+            task: TaskId::PickCube,
+            method: Method::Gains,
+            seed: 0,
+            steps: 10,
+            reward: RewardMode::Sparse,
+            spread: Spread::Standard,
+            teleop: TeleopSection::default(),
+            warmup: 1,
+            utd: 1,
+            eval_every: 5,
+            eval_trials: 1,
+            sync_every: 1,
+            obs_norm: true,
+            out: PathBuf::new(),
+            agent: cfg,
+            resume: false,
+            demos: None,
+            snapshots: vec![],
+        };
+        let f = options_fingerprint(&opt);
+        assert!(debug_leaves(&f).len() > 50, "{f}");
+        assert!(same_options(&f, &f).is_ok());
+    }
 
     #[test]
     fn the_evaluation_reads_the_critics_start_value_and_none_without_critics() {
