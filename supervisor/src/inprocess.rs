@@ -783,6 +783,11 @@ struct ResumePoint {
     sampler: agents::rngstate::RngState,
     /// Lengths of [`APPENDED`] at the point.
     files: Vec<u64>,
+    /// The update's threads (`agents::threads()`): its float sums follow them, so a run
+    /// continued on another count is not the uninterrupted run to the digit. `None`: a point
+    /// from before it was recorded.
+    #[serde(default)]
+    threads: Option<usize>,
 }
 
 fn options_fingerprint(opt: &TrainOptions) -> String {
@@ -919,6 +924,14 @@ fn read_resume_point(opt: &TrainOptions) -> Result<Option<ResumePoint>> {
         steps: asked_steps(&opt.out)?,
         ..opt.clone()
     });
+    if let Some(t) = p.threads.filter(|&t| t != agents::threads()) {
+        eprintln!(
+            "gains: {} was trained with {t} update threads, this process has {} \
+             (RAYON_NUM_THREADS): it continues, but not to the digit as it would have",
+            opt.out.display(),
+            agents::threads()
+        );
+    }
     if let Err(diff) = same_options(&p.options, &given) {
         bail!(
             "--resume needs the options the run in {} was started with (see its config.toml); \
@@ -1251,6 +1264,7 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                     wall_s: start.elapsed().as_secs_f64(),
                     buffers: learner.buffers.pushed(),
                     sampler: learner.sampler_state(),
+                    threads: Some(agents::threads()),
                     files: file_lens(&opt.out),
                 };
                 let tmp = opt.out.join(format!("{RESUME}.tmp"));
