@@ -1048,6 +1048,15 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
     } else {
         None
     };
+    if let Some(p) = point.as_ref().filter(|p| p.start.steps >= opt.steps) {
+        bail!(
+            "--resume: {} continues from {} env steps, at or past the --steps {} asked for; \
+             nothing was changed",
+            opt.out.display(),
+            p.start.steps,
+            opt.steps
+        );
+    }
     if finished && point.is_none() {
         bail!(
             "--resume: {} is finished but has no resume point ({RESUME}) to train on from; \
