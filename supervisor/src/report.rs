@@ -958,12 +958,9 @@ fn value_distribution_section(
                 }
                 let (cfg, read) = crate::inprocess::value_distribution(&dir, &ck, &states)?;
                 let k = cfg.atoms();
-                let run_q = |f: fn(&agents::CriticReadout) -> f32| {
-                    read.iter().map(|(_, x)| f64::from(f(x))).sum::<f64>() / read.len() as f64
-                };
-                q.push(run_q(|x| x.q));
-                lo.push(run_q(|x| x.lower_tail));
-                for (si, (atoms, _)) in read.iter().enumerate() {
+                for (si, (atoms, readout)) in read.iter().enumerate() {
+                    q.push(f64::from(readout.q));
+                    lo.push(f64::from(readout.lower_tail));
                     min.push(atoms.iter().copied().fold(f32::INFINITY, f32::min).into());
                     max.push(
                         atoms
