@@ -859,7 +859,13 @@ fn debug_leaves(text: &str) -> std::collections::BTreeMap<String, String> {
 /// value (off, zero, none, empty: what the older gains did without it), so an upgrade does
 /// not strand a run. `Err` lists the differences.
 fn same_options(run: &str, given: &str) -> std::result::Result<(), Vec<String>> {
-    let (r, g) = (debug_leaves(run), debug_leaves(given));
+    // The budget may change on a resume (a larger one trains the run on).
+    let leaves = |t: &str| {
+        let mut l = debug_leaves(t);
+        l.remove("steps");
+        l
+    };
+    let (r, g) = (leaves(run), leaves(given));
     let neutral = ["0.0", "0", "false", "None", "[]", "\"\""];
     let mut diff: Vec<String> = r
         .iter()
@@ -915,15 +921,13 @@ fn load_resume_point(out: &Path) -> Result<Option<ResumePoint>> {
 }
 
 /// The resume point of `opt.out`, its options checked against `opt`'s (`steps` aside: a
-/// larger `--steps` trains the run on, as the multi-process runtime does).
+/// larger `--steps` trains the run on, as the multi-process runtime does; see
+/// [`same_options`]).
 fn read_resume_point(opt: &TrainOptions) -> Result<Option<ResumePoint>> {
     let Some(p) = load_resume_point(&opt.out)? else {
         return Ok(None);
     };
-    let given = options_fingerprint(&TrainOptions {
-        steps: asked_steps(&opt.out)?,
-        ..opt.clone()
-    });
+    let given = options_fingerprint(opt);
     if let Some(t) = p.threads.filter(|&t| t != agents::threads()) {
         eprintln!(
             "gains: {} was trained with {t} update threads, this process has {} \
@@ -1087,7 +1091,6 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
             l
         }
         Some(p) => {
-            cut_files(&opt.out, &p.files)?;
             let ck = ck_dir.join(&p.checkpoint);
             // The agent as the checkpoint records it (with the normalisation fitted then).
             let cfg = crate::runfolder::checkpoint_info(&ck)?
@@ -1110,6 +1113,8 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                 l.set_sampler_state(&p.sampler),
                 "{RESUME}: a malformed sampler state"
             );
+            // Checked: from here on the folder is changed.
+            cut_files(&opt.out, &p.files)?;
             if finished {
                 // The shorter run's final policy stays beside the longer one's.
                 let keep =
@@ -1486,6 +1491,8 @@ mod tests {
                 .collect::<Vec<_>>(),
             want
         );
+        // The budget is not compared (a resume may raise it).
+        assert!(same_options("O { steps: 1000, a: 1 }", "O { steps: 1500, a: 1 }").is_ok());
         let run = "O { a: 1, s: S { k: 0.5 } }";
         assert!(same_options(run, "O { a: 1, s: S { k: 0.5, new: 0.0 }, d: None }").is_ok());
         let e = same_options(run, "O { a: 1, s: S { k: 0.5, new: 1.0 } }").unwrap_err();

@@ -285,7 +285,7 @@ pub fn check_seeds_disjoint(runs: &[RunSeeds]) -> Result<()> {
 }
 
 fn median(v: &[f64]) -> f64 {
-    let mut s = v.to_vec();
+    let mut s: Vec<f64> = v.iter().copied().filter(|x| !x.is_nan()).collect();
     s.sort_by(f64::total_cmp);
     match s.len() {
         0 => f64::NAN,
@@ -928,6 +928,8 @@ fn value_distribution_section(
         n_states - 1
     );
     let mut panels = Vec::new();
+    // Runs that finished before the stages were asked for have no snapshots: named, left out.
+    let mut without = Vec::new();
     for ((ti, key), rs) in groups {
         if rs
             .first()
@@ -949,12 +951,8 @@ fn value_distribution_section(
                     .join("checkpoints")
                     .join(format!("step_{stage:08}.safetensors"));
                 if !ck.exists() {
-                    bail!(
-                        "{}: no snapshot at {stage} env steps ({}): the run was trained without \
-                         [value_distribution] stages; move it aside and run the experiment again",
-                        spec.cell_id(&r.cell),
-                        ck.display()
-                    );
+                    without.push(format!("{} at {stage}", spec.cell_id(&r.cell)));
+                    continue;
                 }
                 let (cfg, read) = crate::inprocess::value_distribution(&dir, &ck, &states)?;
                 let k = cfg.atoms();
@@ -988,6 +986,9 @@ fn value_distribution_section(
                         }
                     }
                 }
+            }
+            if q.is_empty() {
+                continue;
             }
             let ms = |v: &[f64]| fmt_ms(mean_std(v), 2);
             let _ = writeln!(
@@ -1026,6 +1027,13 @@ fn value_distribution_section(
         }
     }
     md.push('\n');
+    if !without.is_empty() {
+        let _ = writeln!(
+            md,
+            "Left out, no snapshot there (trained before these stages were asked for): {}.\n",
+            without.join(", ")
+        );
+    }
     crate::runfolder::write_nofollow(&spec.out.join("curves").join("value-distribution.csv"), csv)?;
     let lows = panels
         .iter()

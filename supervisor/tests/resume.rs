@@ -190,6 +190,26 @@ fn extended_run_equals_the_whole(whole: &Path) {
             final_1000
         );
     }
+    // Killed as soon as it has taken the larger budget (config.toml rewritten, no new resume
+    // point yet), then resumed again with it.
+    let mut child = train_for(&short, "1500", &["--resume"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while !std::fs::read_to_string(short.join("config.toml"))
+        .is_ok_and(|t| t.contains("steps = 1500"))
+    {
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the train-on ended early"
+        );
+        assert!(t0.elapsed() < Duration::from_secs(600), "no new budget");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
     let o = train_for(&short, "1500", &["--resume"]).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_same_run(whole, &short);
