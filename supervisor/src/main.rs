@@ -921,29 +921,20 @@ fn status(a: StatusArgs) -> Result<()> {
     Ok(())
 }
 
-/// `--operator-sim TOML`s applied in order onto `[teleop.sim]` (unknown keys refused).
+/// `--operator-sim TOML`s applied in order onto `[teleop.sim]` (unknown keys refused): each
+/// flag's keys replace the same keys of what is there, as TOML tables merge.
 fn with_sim_flags(
     sim: &mut shm_schema::config::SimOperatorOverrides,
     flags: &[String],
 ) -> Result<()> {
     for f in flags {
-        let o: shm_schema::config::SimOperatorOverrides =
+        let over: toml::Table =
             toml::from_str(f).with_context(|| format!("--operator-sim {f:?}"))?;
-        macro_rules! take {
-            ($($k:ident),*) => {$( if o.$k.is_some() { sim.$k = o.$k; } )*};
-        }
-        take!(
-            stall_steps,
-            delay_median_s,
-            delay_sigma,
-            delay_judge_s,
-            lapse_p,
-            lapse_min_s,
-            lapse_max_s,
-            min_hold,
-            max_hold,
-            recover_gain
-        );
+        let mut merged = toml::Table::try_from(&*sim)?;
+        merged.extend(over);
+        *sim = merged
+            .try_into()
+            .with_context(|| format!("--operator-sim {f:?}"))?;
     }
     Ok(())
 }
