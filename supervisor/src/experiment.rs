@@ -550,10 +550,16 @@ impl Spec {
                 || v.stages[v.stages.len() - 1] > last
             {
                 bail!(
-                    "{}: [value_distribution] stages {:?}: give ascending env steps in 1..={last} \
-                     (the smallest steps of the experiment's tasks)",
+                    "{}: {} stages {:?}: give ascending env steps in 1..={last} \
+                     (the smallest steps of the experiment's tasks{})",
                     file.display(),
-                    v.stages
+                    if quick {
+                        "[quick] value_distribution"
+                    } else {
+                        "[value_distribution]"
+                    },
+                    v.stages,
+                    if quick { " in the quick preset" } else { "" }
                 );
             }
             if v.states == Some(0) {

@@ -928,20 +928,20 @@ fn read_resume_point(opt: &TrainOptions) -> Result<Option<ResumePoint>> {
         return Ok(None);
     };
     let given = options_fingerprint(opt);
-    if let Some(t) = p.threads.filter(|&t| t != agents::threads()) {
-        eprintln!(
-            "gains: {} was trained with {t} update threads, this process has {} \
-             (RAYON_NUM_THREADS): it continues, but not to the digit as it would have",
-            opt.out.display(),
-            agents::threads()
-        );
-    }
     if let Err(diff) = same_options(&p.options, &given) {
         bail!(
             "--resume needs the options the run in {} was started with (see its config.toml); \
              these differ:\n  {}",
             opt.out.display(),
             diff.join("\n  ")
+        );
+    }
+    if let Some(t) = p.threads.filter(|&t| t != agents::threads()) {
+        eprintln!(
+            "gains: {} was trained with {t} update threads, this process has {} \
+             (RAYON_NUM_THREADS): it continues, but not to the digit as it would have",
+            opt.out.display(),
+            agents::threads()
         );
     }
     Ok(Some(p))
