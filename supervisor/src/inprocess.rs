@@ -387,10 +387,9 @@ pub fn value_distribution(
         .map(|obs| {
             let d = policy.act(obs, Mode::Eval)?;
             to_env_action(&d, &mut action);
-            Ok((
-                agent.critic_atoms_at(obs, &action[..a])?,
-                agent.critic_readout(obs, &action[..a])?,
-            ))
+            let atoms = agent.critic_atoms_at(obs, &action[..a])?;
+            let readout = agent.readout_of_atoms(&atoms);
+            Ok((atoms, readout))
         })
         .collect::<Result<Vec<_>>>()?;
     Ok((agent.config().clone(), out))
@@ -888,16 +887,17 @@ fn same_options(run: &str, given: &str) -> std::result::Result<(), Vec<String>> 
 /// The steps the run in `out` was last asked for (its config.toml's `[train] steps`): a
 /// resume may ask for more, never for other options.
 fn asked_steps(out: &Path) -> Result<u64> {
-    let path = out.join("config.toml");
-    let text =
-        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    let t: toml::Table =
-        toml::from_str(&text).with_context(|| format!("{} is damaged", path.display()))?;
-    t.get("train")
-        .and_then(|t| t.get("steps"))
+    crate::experiment::read_run_config(out)?
+        .train
+        .get("steps")
         .and_then(toml::Value::as_integer)
         .and_then(|s| u64::try_from(s).ok())
-        .with_context(|| format!("{} records no [train] steps", path.display()))
+        .with_context(|| {
+            format!(
+                "{} records no [train] steps",
+                out.join("config.toml").display()
+            )
+        })
 }
 
 /// `<out>/resume.json`, read and of this gains's schema; `None` where there is none.
@@ -1033,19 +1033,21 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
     let last = opt.out.join("checkpoints").join("latest.safetensors");
     // A finished run trains on when a larger --steps is asked for: from its last resume
     // point (before the end), so its figures are those of one run of the larger budget.
-    let finished = opt.resume && last.exists();
-    if finished {
-        let done = asked_steps(&opt.out)?;
-        if opt.steps <= done {
-            bail!(
-                "--resume: the run in {} is finished ({} is its final checkpoint, after {done} \
-                 steps); nothing was changed. `gains eval --run {}` evaluates it, a --steps \
-                 above {done} trains it on, --overwrite starts it over",
-                opt.out.display(),
-                last.display(),
-                opt.out.display()
-            );
-        }
+    // The finished run's budget.
+    let finished = if opt.resume && last.exists() {
+        Some(asked_steps(&opt.out)?)
+    } else {
+        None
+    };
+    if let Some(done) = finished.filter(|&done| opt.steps <= done) {
+        bail!(
+            "--resume: the run in {} is finished ({} is its final checkpoint, after {done} \
+             steps); nothing was changed. `gains eval --run {}` evaluates it, a --steps \
+             above {done} trains it on, --overwrite starts it over",
+            opt.out.display(),
+            last.display(),
+            opt.out.display()
+        );
     }
     let point = if opt.resume {
         read_resume_point(opt)?
@@ -1061,7 +1063,7 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
             opt.steps
         );
     }
-    if finished && point.is_none() {
+    if finished.is_some() && point.is_none() {
         bail!(
             "--resume: {} is finished but has no resume point ({RESUME}) to train on from; \
              nothing was changed",
@@ -1115,10 +1117,9 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
             );
             // Checked: from here on the folder is changed.
             cut_files(&opt.out, &p.files)?;
-            if finished {
+            if let Some(done) = finished {
                 // The shorter run's final policy stays beside the longer one's.
-                let keep =
-                    last.with_file_name(format!("final-{}.safetensors", asked_steps(&opt.out)?));
+                let keep = last.with_file_name(format!("final-{done}.safetensors"));
                 std::fs::rename(&last, &keep)
                     .with_context(|| format!("moving {} to {}", last.display(), keep.display()))?;
                 eprintln!(

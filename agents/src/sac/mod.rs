@@ -352,7 +352,12 @@ impl Agent {
     /// critics of the mean of the atoms with tau <= tau_th). Scalar critics: both are the
     /// minimum over the critics.
     pub fn critic_readout(&self, obs: &[f32], act: &[f32]) -> Result<CriticReadout, Error> {
-        let z = self.critic_atoms_at(obs, act)?;
+        Ok(self.readout_of_atoms(&self.critic_atoms_at(obs, act)?))
+    }
+
+    /// [`Agent::critic_readout`] of atoms already read (`critic_atoms_at`'s), without a
+    /// second pass through the critics.
+    pub fn readout_of_atoms(&self, z: &[f32]) -> CriticReadout {
         let k = self.cfg.atoms();
         let (mut q, mut lo, mut sum) = (f32::INFINITY, f32::INFINITY, 0.0f32);
         let mut lanes = Vec::new();
@@ -374,7 +379,7 @@ impl Agent {
         if self.cfg.explore_score == ExploreScore::Pooled {
             let pooled = self.cfg.pooled_lower_tail_atoms();
             lower_tail_min(
-                &z,
+                z,
                 z.len(),
                 pooled,
                 &mut lanes,
@@ -384,17 +389,17 @@ impl Agent {
         let target = if self.cfg.distributional() {
             // The critic step's truncation with r = 0, no discount: the kept pool itself.
             let keep = self.cfg.kept_atoms();
-            let y = truncated_targets(&z, z.len(), keep, &[0.0], &[0.0], &[0.0], 0.0, 1.0);
+            let y = truncated_targets(z, z.len(), keep, &[0.0], &[0.0], &[0.0], 0.0, 1.0);
             y.iter().sum::<f32>() / keep as f32
         } else {
             q
         };
-        Ok(CriticReadout {
+        CriticReadout {
             q,
             lower_tail: lo,
             mean: sum / self.nets.critics.len() as f32,
             target,
-        })
+        }
     }
 
     /// Every critic's atoms at (`obs`, `act`) (raw observation, continuous part `act_dim`),
