@@ -22,6 +22,21 @@ use crate::sac::{Agent, ParamGroup};
 
 const FORMAT: &str = "gains-checkpoint-1";
 
+/// The file name of a run's snapshot of the whole agent at `env_steps`
+/// (`checkpoints/step_<N>.safetensors`: the learning curve, the value distribution).
+pub fn snapshot_file(env_steps: u64) -> String {
+    format!("step_{env_steps:08}.safetensors")
+}
+
+/// The env steps of a [`snapshot_file`] name; `None` for any other file.
+pub fn snapshot_step(file_name: &str) -> Option<u64> {
+    file_name
+        .strip_prefix("step_")?
+        .strip_suffix(".safetensors")?
+        .parse()
+        .ok()
+}
+
 fn err(path: &Path, msg: impl Into<String>) -> Error {
     Error::Checkpoint {
         path: path.to_path_buf(),

@@ -268,7 +268,7 @@ pub fn run<S: Service>(ctx: &RoleCtx) -> Result<()> {
             let p = ctx
                 .run_dir
                 .join("checkpoints")
-                .join(format!("step_{env_steps:08}.safetensors"));
+                .join(agents::checkpoint::snapshot_file(env_steps));
             learner.agent.save(&p)?;
             *next = next_multiple(env_steps);
         }

@@ -304,13 +304,7 @@ pub fn evaluate_curve(
         .with_context(|| format!("listing {}", dir.display()))?
         .filter_map(|e| {
             let p = e.ok()?.path();
-            let step = p
-                .file_name()?
-                .to_str()?
-                .strip_prefix("step_")?
-                .strip_suffix(".safetensors")?
-                .parse()
-                .ok()?;
+            let step = agents::checkpoint::snapshot_step(p.file_name()?.to_str()?)?;
             Some((step, p))
         })
         .collect();
@@ -1328,7 +1322,7 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
             std::fs::create_dir_all(&ck_dir)?;
             learner
                 .agent
-                .save(&ck_dir.join(format!("step_{steps:08}.safetensors")))?;
+                .save(&ck_dir.join(agents::checkpoint::snapshot_file(steps)))?;
         }
         if steps % opt.eval_every == 0 || steps == opt.steps {
             let (sr, vr, len) = evaluate(

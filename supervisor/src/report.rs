@@ -898,6 +898,11 @@ fn robustness_section(
     )
 }
 
+/// The quantile fraction atom `j` of `k` stands for: the midpoint (2j + 1) / 2k.
+fn tau_mid(j: usize, k: usize) -> f64 {
+    (2 * j + 1) as f64 / (2 * k) as f64
+}
+
 /// The paper's "Distributional Q-value Estimates at Different Stages of Training": at each
 /// stage's snapshot (`checkpoints/step_<N>.safetensors`), every critic's atoms at fixed states
 /// (the first observations of evaluation episodes of one seed, the same for every run) with
@@ -949,7 +954,7 @@ fn value_distribution_section(
                 let dir = spec.cell_dir(&r.cell);
                 let ck = dir
                     .join("checkpoints")
-                    .join(format!("step_{stage:08}.safetensors"));
+                    .join(agents::checkpoint::snapshot_file(stage));
                 if !ck.exists() {
                     without.push(format!("{} at {stage}", spec.cell_id(&r.cell)));
                     continue;
@@ -981,7 +986,7 @@ fn value_distribution_section(
                                 task.name(),
                                 r.cell.seed,
                                 m + 1,
-                                (2 * j + 1) as f64 / (2 * k) as f64
+                                tau_mid(j, k)
                             );
                         }
                     }
@@ -1003,21 +1008,18 @@ fn value_distribution_section(
             let series = per
                 .iter()
                 .enumerate()
-                .map(|(m, atoms)| {
-                    let k = atoms.len();
-                    plot::Series {
-                        label: format!("critic {}", m + 1),
-                        color: VARIANT_COLORS[m % VARIANT_COLORS.len()],
-                        dashed: m > 0,
-                        points: atoms
-                            .iter()
-                            .enumerate()
-                            .map(|(j, v)| {
-                                let (mean, sd) = mean_std(v);
-                                ((2 * j + 1) as f64 / (2 * k) as f64, mean, sd)
-                            })
-                            .collect(),
-                    }
+                .map(|(m, atoms)| plot::Series {
+                    label: format!("critic {}", m + 1),
+                    color: VARIANT_COLORS[m % VARIANT_COLORS.len()],
+                    dashed: m > 0,
+                    points: atoms
+                        .iter()
+                        .enumerate()
+                        .map(|(j, v)| {
+                            let (mean, sd) = mean_std(v);
+                            (tau_mid(j, atoms.len()), mean, sd)
+                        })
+                        .collect(),
                 })
                 .collect();
             panels.push(plot::Panel {
