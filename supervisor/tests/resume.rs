@@ -81,6 +81,27 @@ fn records(dir: &Path) -> (Batch, Batch) {
     (all(&b.online), all(&b.intervention))
 }
 
+/// Runs `cmd` and SIGKILLs it as soon as `ready` holds (polled every 5 ms), wherever it is
+/// by then; fails if it ends first or `what` does not come within 600 s.
+fn kill_once(mut cmd: Command, what: &str, ready: impl Fn() -> bool) {
+    let mut child = cmd
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while !ready() {
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run ended before {what}"
+        );
+        assert!(t0.elapsed() < Duration::from_secs(600), "no {what}");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+}
+
 fn data_rows(path: &Path) -> usize {
     std::fs::read_to_string(path).map_or(0, |t| t.lines().count().saturating_sub(1))
 }
@@ -94,22 +115,9 @@ fn a_killed_in_process_run_resumes_exactly_where_an_uninterrupted_one_would_be()
     // Killed once two evaluations are written (so a resume point exists), wherever the
     // trainer is by then.
     let cut = dir("cut");
-    let mut child = train(&cut, &[])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let t0 = Instant::now();
-    while !(cut.join("resume.json").exists() && data_rows(&cut.join("eval.csv")) >= 2) {
-        assert!(
-            child.try_wait().unwrap().is_none(),
-            "the run ended before it could be killed"
-        );
-        assert!(t0.elapsed() < Duration::from_secs(600), "no resume point");
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    child.kill().unwrap();
-    child.wait().unwrap();
+    kill_once(train(&cut, &[]), "a resume point", || {
+        cut.join("resume.json").exists() && data_rows(&cut.join("eval.csv")) >= 2
+    });
     assert!(
         !cut.join("checkpoints/latest.safetensors").exists(),
         "the run finished before the kill"
@@ -192,24 +200,14 @@ fn extended_run_equals_the_whole(whole: &Path) {
     }
     // Killed as soon as it has taken the larger budget (config.toml rewritten, no new resume
     // point yet), then resumed again with it.
-    let mut child = train_for(&short, "1500", &["--resume"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let t0 = Instant::now();
-    while !std::fs::read_to_string(short.join("config.toml"))
-        .is_ok_and(|t| t.contains("steps = 1500"))
-    {
-        assert!(
-            child.try_wait().unwrap().is_none(),
-            "the train-on ended early"
-        );
-        assert!(t0.elapsed() < Duration::from_secs(600), "no new budget");
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    child.kill().unwrap();
-    child.wait().unwrap();
+    kill_once(
+        train_for(&short, "1500", &["--resume"]),
+        "the new budget",
+        || {
+            std::fs::read_to_string(short.join("config.toml"))
+                .is_ok_and(|t| t.contains("steps = 1500"))
+        },
+    );
     let o = train_for(&short, "1500", &["--resume"]).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_same_run(whole, &short);
