@@ -189,6 +189,8 @@ pub struct SimOperatorOverrides {
     pub max_hold: Option<u32>,
     /// Progress above the policy's best at which the expert counts as having recovered.
     pub recover_gain: Option<f32>,
+    /// A step heading where the expert heads (cosine at least this) is no stall; above 1: off.
+    pub follow_cos: Option<f32>,
 }
 
 impl Default for TeleopSection {

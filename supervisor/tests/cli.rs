@@ -353,6 +353,7 @@ fn operator_sim_flags_are_checked_before_any_run_folder_is_made() {
         ("stal = 3", &["--operator-sim", "stal"][..]),
         ("stall_steps = 0", &["stall_steps = 0"][..]),
         ("recover_gain = -1", &["recover_gain = -1"][..]),
+        ("follow_cos = nan", &["follow_cos = NaN"][..]),
     ] {
         for in_process in [true, false] {
             let run = dir.join("run");

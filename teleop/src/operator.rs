@@ -6,7 +6,10 @@
 //!
 //! A model is three parts, all seeded:
 //! - a **trigger** (when a person would see the policy failing): the task's progress measure
-//!   (dense reward) has not reached a new best for `stall_steps`; a safety violation is
+//!   (dense reward) has not reached a new best for `stall_steps` steps in which the arm was
+//!   not heading where the expert would head (`follow_cos`: a person watching the arm travel
+//!   to the next box does not call that a stall; without this the rule takes over from the
+//!   expert itself on 46 % of its Arrange-Boxes steps); a safety violation is
 //!   imminent (the TCP, moving on, would leave the workspace through a wall or the ceiling
 //!   within `lookahead` steps — not the floor: the work is on the table — or a speed is
 //!   within `speed_frac` of its limit); or the applied motion has pointed away from
@@ -97,6 +100,10 @@ pub struct SimParams {
     /// for `deviation_steps` consecutive steps (0 = off), while the expert wants to move.
     pub deviation_steps: u32,
     pub deviation_cos: f32,
+    /// Stall: a step without progress whose applied translation has at least this cosine
+    /// with the expert's (both moving) is not counted; above 1 every such step counts (the
+    /// rule before 2026-12-22).
+    pub follow_cos: f32,
     pub reaction: Delay,
     pub release: Delay,
     pub min_hold: u32,
@@ -149,6 +156,7 @@ impl Preset {
             speed_frac: 0.9,
             deviation_steps: 4,
             deviation_cos: 0.0,
+            follow_cos: 0.5,
             reaction: Delay::NONE,
             release: Delay::NONE,
             min_hold: 5,
@@ -212,6 +220,13 @@ impl SimParams {
         set(&mut self.min_hold, o.min_hold);
         set(&mut self.max_hold, o.max_hold);
         set(&mut self.recover_gain, o.recover_gain);
+        set(&mut self.follow_cos, o.follow_cos);
+        if !self.follow_cos.is_finite() || self.follow_cos < -1.0 {
+            bail!(
+                "[teleop.sim] follow_cos = {}: a cosine in [-1, 1] (above 1: off)",
+                self.follow_cos
+            );
+        }
         let r = &self.reaction;
         for (key, v) in [
             ("delay_median_s", r.median_s),
@@ -327,24 +342,31 @@ impl SimOperator {
 
     /// The cue this frame gives, if any (updates the progress and deviation trackers).
     fn cue(&mut self, f: &Frame) -> Option<Cue> {
-        let level = self.level(f);
-        if level > self.best + self.p.progress_eps {
-            self.best = level;
-            self.since_best = 0;
-        } else {
-            self.since_best += 1;
-        }
-        // Deviation: the motion that led here against what the expert wanted there.
+        // The motion that led here against what the expert wanted there: `None` unless both
+        // move (the expert by more than 0.3 of full scale).
         let n = self.n_trans();
-        if self.has_prev && self.p.deviation_steps > 0 {
+        let cos = self.has_prev.then(|| {
             let (mut dot, mut na, mut ne) = (0.0f32, 0.0f32, 0.0f32);
             for i in 0..n {
                 dot += f.applied[i] * self.prev_expert[i];
                 na += f.applied[i] * f.applied[i];
                 ne += self.prev_expert[i] * self.prev_expert[i];
             }
-            let moving = ne.sqrt() > 0.3 && na.sqrt() > 1e-3;
-            if moving && dot / (na.sqrt() * ne.sqrt()) < self.p.deviation_cos {
+            let (na, ne) = (na.sqrt(), ne.sqrt());
+            (ne > 0.3 && na > 1e-3).then(|| (dot / (na * ne), na / ne))
+        });
+        let cos = cos.flatten();
+        let level = self.level(f);
+        // Following: heading where the expert heads, at a third of its speed or more.
+        let following = cos.is_some_and(|(c, speed)| c >= self.p.follow_cos && speed >= 1.0 / 3.0);
+        if level > self.best + self.p.progress_eps {
+            self.best = level;
+            self.since_best = 0;
+        } else if !following {
+            self.since_best += 1;
+        }
+        if self.has_prev && self.p.deviation_steps > 0 {
+            if cos.is_some_and(|(c, _)| c < self.p.deviation_cos) {
                 self.deviating += 1;
             } else {
                 self.deviating = 0;
@@ -429,8 +451,9 @@ fn tcp_mid(f: &Frame) -> [f64; 3] {
 
 impl Operator for SimOperator {
     fn wants_expert(&self) -> bool {
-        // The deviation cue compares the applied motion with the expert's.
-        self.p.deviation_steps > 0
+        // The deviation cue and the stall's following rule compare the applied motion with
+        // the expert's.
+        self.p.deviation_steps > 0 || self.p.follow_cos <= 1.0
     }
 
     fn cause(&self) -> &'static str {
@@ -582,6 +605,67 @@ mod tests {
 
     fn spec() -> TaskSpec {
         *TaskId::PickCube.spec()
+    }
+
+    /// The share of steps `p`'s operator holds control while the task's own expert drives
+    /// the real environment (the expert's action is applied whoever is in control): the
+    /// intervention ratio a policy as good as the expert would see.
+    fn expert_taken_over(task: TaskId, p: SimParams, episodes: u64) -> f64 {
+        use shm_schema::{Command, Verdict};
+        use simhost::process::Plant;
+        let mut plant = Plant::new(simhost::EnvConfig::new(task, 7), 1).unwrap();
+        let mut o = SimOperator::new(p, *task.spec(), 3);
+        plant.reset(shm_schema::EpisodeEnd::None, shm_schema::Reason::None);
+        let mut expert = vec![0.0f32; task.spec().action.dim()];
+        let (mut steps, mut held, mut done) = (0u32, 0u32, 0);
+        while done < episodes {
+            plant.env.expert_action(&mut expert);
+            let in_control = o.decide(&plant.frame, &expert);
+            let mut c = Command::zeroed();
+            c.id = plant.frame.id;
+            if plant.frame.has(frame::DONE) {
+                c.verdict = Verdict::Reset as u32;
+                done += 1;
+            } else {
+                c.verdict = Verdict::Apply as u32;
+                c.source = if in_control {
+                    Source::Intervention
+                } else {
+                    Source::Policy
+                } as u32;
+                c.action[..expert.len()].copy_from_slice(&expert);
+                steps += 1;
+                held += u32::from(in_control);
+            }
+            assert!(plant.apply(&c).unwrap());
+        }
+        f64::from(held) / f64::from(steps)
+    }
+
+    #[test]
+    fn the_operator_leaves_the_expert_alone_on_every_task() {
+        for task in TaskId::ALL {
+            let share = expert_taken_over(task, Preset::Ideal.params(), 3);
+            assert!(
+                share < 0.05,
+                "{}: the operator holds {:.0} % of the expert's own steps",
+                task.name(),
+                100.0 * share
+            );
+        }
+        // Without the following rule the travel between boxes, and to the rope's next
+        // grip, is a stall (75 % and 66 % of the expert's steps held when measured).
+        let mut old = Preset::Ideal.params();
+        old.follow_cos = 2.0;
+        for task in [TaskId::ArrangeBoxes, TaskId::StraightenRope] {
+            let share = expert_taken_over(task, old, 3);
+            assert!(
+                share > 0.2,
+                "{}: old rule held {:.0} %",
+                task.name(),
+                100.0 * share
+            );
+        }
     }
 
     /// An ideal operator (no deviation cue) that has seen an episode's first frame, the
