@@ -453,6 +453,10 @@ pub struct EpisodeTrace {
     pub max_dense: f32,
     pub final_dense: f32,
     pub gripper_changes: u32,
+    /// The task's progress level at the start and the end, where its dense reward is a
+    /// per-step change (Arrange-Boxes: minus the boxes' summed distance to their pads, m;
+    /// Straighten-Rope: minus the rope's deviation from its line).
+    pub level: Option<(f32, f32)>,
 }
 
 impl EpisodeTrace {
@@ -650,6 +654,7 @@ fn evaluate_range(
     for episode in range {
         let mut q0 = 0.0f64;
         let mut obs = env.reset().to_vec();
+        let level0 = setup.task.progress_level(&obs);
         policy.new_episode();
         let (mut max_dense, mut changes, mut last_grip) = (f32::MIN, 0u32, None);
         let (mut ret, mut disc, mut first) = (0.0f64, 1.0f64, true);
@@ -702,6 +707,7 @@ fn evaluate_range(
                     max_dense,
                     final_dense: o.dense_reward,
                     gripper_changes: changes,
+                    level: level0.zip(setup.task.progress_level(&obs)),
                 });
                 break;
             }

@@ -884,12 +884,15 @@ fn eval(a: EvalArgs) -> Result<()> {
     )?;
     for (i, t) in e.episodes.iter().enumerate().filter(|_| a.episodes) {
         println!(
-            "episode {i:3}: {:>3} steps, {:<16} best progress {:.3}, final {:.3}, gripper changes {}",
+            "episode {i:3}: {:>3} steps, {:<16} best progress {:.3}, final {:.3}, gripper changes {}{}",
             t.len,
             t.outcome(),
             t.max_dense,
             t.final_dense,
-            t.gripper_changes
+            t.gripper_changes,
+            t.level
+                .map(|(a, b)| format!(", level {a:.3} -> {b:.3}"))
+                .unwrap_or_default()
         );
     }
     println!(
