@@ -746,6 +746,23 @@ fn run_config(opt: &TrainOptions) -> RunConfig {
     rc
 }
 
+/// [`run_config`] under the stall rule the run started with (`None`: before the following
+/// rule, which a resumed run from then goes on without).
+fn chain_config(opt: &TrainOptions, stall_rule: Option<u32>) -> RunConfig {
+    let mut rc = run_config(opt);
+    if stall_rule.is_none() && rc.teleop.sim.follow_cos.is_none() {
+        rc.teleop.sim.follow_cos = Some(2.0);
+        if rc.teleop.operator.starts_with("sim-") {
+            eprintln!(
+                "gains: {} started before the simulated operators' following rule; it \
+                 continues without it (follow_cos = 2.0)",
+                opt.out.display()
+            );
+        }
+    }
+    rc
+}
+
 /// `<out>/resume.json`: where a stopped in-process run continues.
 const RESUME: &str = "resume.json";
 const RESUME_SCHEMA: &str = "gains-inprocess-resume-1";
@@ -787,7 +804,15 @@ struct ResumePoint {
     /// from before it was recorded.
     #[serde(default)]
     threads: Option<usize>,
+    /// The simulated operators' stall rule the run started with ([`STALL_RULE`]); `None`: a
+    /// run from before the following rule (`teleop::operator`, `follow_cos`), which a resume
+    /// keeps so the run goes on as it began.
+    #[serde(default)]
+    stall_rule: Option<u32>,
 }
+
+/// The stall rule of this gains: a step that follows the expert is no stall.
+const STALL_RULE: u32 = 2;
 
 fn options_fingerprint(opt: &TrainOptions) -> String {
     let mut o = opt.clone();
@@ -1078,7 +1103,8 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
         );
     }
     let ck_dir = opt.out.join("checkpoints");
-    let rc = run_config(opt);
+    let stall_rule = point.as_ref().map_or(Some(STALL_RULE), |p| p.stall_rule);
+    let rc = chain_config(opt, stall_rule);
     // The learner's core (buffers, updates, IBRL's pre-training) and the chain of the
     // other roles' cores, as the processes run them.
     let mut learner = match &point {
@@ -1280,6 +1306,7 @@ pub fn train(opt: &TrainOptions, mut progress: impl FnMut(&EvalPoint)) -> Result
                     buffers: learner.buffers.pushed(),
                     sampler: learner.sampler_state(),
                     threads: Some(agents::threads()),
+                    stall_rule,
                     files: file_lens(&opt.out),
                 };
                 let tmp = opt.out.join(format!("{RESUME}.tmp"));
@@ -1528,6 +1555,18 @@ mod tests {
         let f = options_fingerprint(&opt);
         assert!(debug_leaves(&f).len() > 50, "{f}");
         assert!(same_options(&f, &f).is_ok());
+
+        // A run from before the following rule (no `stall_rule` in its point) goes on
+        // without it, unless it set one.
+        let mut sim = opt.clone();
+        sim.teleop.operator = "sim-inconsistent".into();
+        assert_eq!(chain_config(&sim, None).teleop.sim.follow_cos, Some(2.0));
+        assert_eq!(
+            chain_config(&sim, Some(STALL_RULE)).teleop.sim.follow_cos,
+            None
+        );
+        sim.teleop.sim.follow_cos = Some(0.7);
+        assert_eq!(chain_config(&sim, None).teleop.sim.follow_cos, Some(0.7));
     }
 
     #[test]
