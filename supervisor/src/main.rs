@@ -1057,7 +1057,7 @@ fn train_in_process(a: TrainArgs) -> Result<()> {
     })?;
     println!(
         "{} {} seed {}: {} env steps, {} updates, {} episodes, intervention ratio {:.3}, \
-         violations {}, final success {:.1} %, 90 % reached at {}, {:.0} s; run dir {}",
+         violations {}, final success {:.1} % ({} trials), 90 % reached at {}, {:.0} s; run dir {}",
         report.task,
         report.method,
         report.seed,
@@ -1067,6 +1067,7 @@ fn train_in_process(a: TrainArgs) -> Result<()> {
         report.intervention_ratio,
         report.violations,
         100.0 * report.final_success_rate,
+        opt.eval_trials,
         report
             .steps_to_90
             .map_or("never".to_string(), |s| format!("{s} steps")),
