@@ -934,6 +934,31 @@ pub fn config_differences(spec: &Spec, c: &Cell, cfg: &RunConfig) -> Vec<String>
     d
 }
 
+/// Why a cell's run may not go on in this experiment: it was trained under the simulated
+/// operators' stall rule from before the following rule (its resume point records no
+/// `stall_rule`), while the cell asks for today's. Mixing the two in one table would compare
+/// two benchmarks.
+pub fn old_stall_rule(spec: &Spec, c: &Cell) -> Option<String> {
+    let dir = spec.cell_dir(c);
+    if !spec.operator_of(c).starts_with("sim-")
+        || spec.variants[c.variant].operator_sim.follow_cos.is_some()
+    {
+        return None;
+    }
+    let text = std::fs::read_to_string(dir.join("resume.json")).ok()?;
+    let point: serde_json::Value = serde_json::from_str(&text).ok()?;
+    point.get("stall_rule").is_none().then(|| {
+        format!(
+            "{} was trained under the simulated operators' stall rule from before 2026-12-22 \
+             (a step following the expert counted as a stall; docs/operators.md): its figures \
+             are not comparable with this experiment's other cells. Nothing was run or \
+             changed; move the folder away to train it again, or give the variant \
+             operator_sim = {{ follow_cos = 2.0 }} to keep the old rule",
+            dir.display()
+        )
+    })
+}
+
 /// The env steps of the last row of a run's eval.csv (0 without one).
 pub fn eval_csv_reach(dir: &Path) -> u64 {
     let Ok(text) = std::fs::read_to_string(dir.join("eval.csv")) else {
@@ -1230,6 +1255,9 @@ pub fn run(a: ExperimentArgs) -> Result<()> {
     let mut states = Vec::new();
     let mut refused = Vec::new();
     for c in &cells {
+        if let Some(why) = old_stall_rule(&spec, c) {
+            refused.push(why);
+        }
         match cell_state(&spec, c) {
             Ok(s) => states.push(s),
             Err(e) => {
@@ -1684,6 +1712,48 @@ mod tests {
         let back: shm_schema::config::SimOperatorOverrides =
             toml::from_str(&toml::to_string(&o).unwrap()).unwrap();
         assert_eq!(back, o);
+    }
+
+    #[test]
+    fn a_run_from_before_the_following_rule_is_refused_for_a_sim_operator_cell() {
+        let f = write(
+            "oldrule",
+            &format!(
+                "operator = \"sim-inconsistent\"\n{}",
+                SMALL.replace(
+                    "name = \"nopess\"\n",
+                    "name = \"nopess\"\noperator_sim = { follow_cos = 2.0 }\n",
+                )
+            ),
+        );
+        let out = f.parent().unwrap().join("out");
+        let s = Spec::load(&f, false, Some(out)).unwrap();
+        let cells = s.cells();
+        let cell = |v: &str| {
+            cells
+                .iter()
+                .find(|c| s.variants[c.variant].name == v && c.seed == 0)
+                .unwrap()
+        };
+        let point = |c: &Cell, text: &str| {
+            let d = s.cell_dir(c);
+            std::fs::create_dir_all(&d).unwrap();
+            std::fs::write(d.join("resume.json"), text).unwrap();
+        };
+        let paper = cell("paper");
+        assert!(old_stall_rule(&s, paper).is_none(), "no run yet");
+        point(paper, "{\"schema\": \"gains-inprocess-resume-1\"}");
+        let why = old_stall_rule(&s, paper).expect("an old-rule run is refused");
+        assert!(why.contains("follow_cos = 2.0"), "{why}");
+        point(
+            paper,
+            "{\"schema\": \"gains-inprocess-resume-1\", \"stall_rule\": 2}",
+        );
+        assert!(old_stall_rule(&s, paper).is_none());
+        // A variant that keeps the old rule on purpose takes old runs.
+        let nopess = cell("nopess");
+        point(nopess, "{\"schema\": \"gains-inprocess-resume-1\"}");
+        assert!(old_stall_rule(&s, nopess).is_none());
     }
 
     #[test]
