@@ -96,11 +96,13 @@ fn same_transitions_in_both_runtimes(task: &str, operator: &str, seed: &str) {
     let b = ReplayBuffers::open(&ip.0.join("buffers"), &cfg).unwrap();
     let (o, n) = (cfg.obs_dim, cfg.act_dim);
     // The processes may run a few steps past the end; the trainer holds the last one back.
+    // An intervention starting in those extra steps labels the steps before it (Sirius's
+    // pre-intervention window), so the last window's labels may differ too.
     assert_same_prefix(
         "online",
         &records(&a.online),
         &records(&b.online),
-        290,
+        290 - cfg.sirius.pre_intervention_steps,
         o,
         n,
     );
