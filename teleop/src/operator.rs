@@ -8,8 +8,8 @@
 //! - a **trigger** (when a person would see the policy failing): the task's progress measure
 //!   (dense reward) has not reached a new best for `stall_steps` steps in which the arm was
 //!   not heading where the expert would head (`follow_cos`: a person watching the arm travel
-//!   to the next box does not call that a stall; without this the rule takes over from the
-//!   expert itself on 46 % of its Arrange-Boxes steps); a safety violation is
+//!   to the next box does not call that a stall; without this an ideal operator holds 75 %
+//!   of the Arrange-Boxes expert's own steps); a safety violation is
 //!   imminent (the TCP, moving on, would leave the workspace through a wall or the ceiling
 //!   within `lookahead` steps — not the floor: the work is on the table — or a speed is
 //!   within `speed_frac` of its limit); or the applied motion has pointed away from
