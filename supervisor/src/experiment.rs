@@ -945,9 +945,7 @@ pub fn old_stall_rule(spec: &Spec, c: &Cell) -> Option<String> {
     {
         return None;
     }
-    let text = std::fs::read_to_string(dir.join("resume.json")).ok()?;
-    let point: serde_json::Value = serde_json::from_str(&text).ok()?;
-    point.get("stall_rule").is_none().then(|| {
+    crate::inprocess::started_before_following_rule(&dir).then(|| {
         format!(
             "{} was trained under the simulated operators' stall rule from before 2026-12-22 \
              (a step following the expert counted as a stall; docs/operators.md): its figures \

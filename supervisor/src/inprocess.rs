@@ -751,12 +751,13 @@ fn run_config(opt: &TrainOptions) -> RunConfig {
 fn chain_config(opt: &TrainOptions, stall_rule: Option<u32>) -> RunConfig {
     let mut rc = run_config(opt);
     if stall_rule.is_none() && rc.teleop.sim.follow_cos.is_none() {
-        rc.teleop.sim.follow_cos = Some(2.0);
+        rc.teleop.sim.follow_cos = Some(teleop::operator::FOLLOW_OFF);
         if rc.teleop.operator.starts_with("sim-") {
             eprintln!(
                 "gains: {} started before the simulated operators' following rule; it \
-                 continues without it (follow_cos = 2.0)",
-                opt.out.display()
+                 continues without it (follow_cos = {})",
+                opt.out.display(),
+                teleop::operator::FOLLOW_OFF
             );
         }
     }
@@ -923,6 +924,22 @@ fn asked_steps(out: &Path) -> Result<u64> {
                 out.join("config.toml").display()
             )
         })
+}
+
+/// Whether the in-process run in `dir` started before the simulated operators' following
+/// rule (its resume point records no stall rule); false without a readable point.
+pub fn started_before_following_rule(dir: &Path) -> bool {
+    // Only the two fields: a point of this schema from any gains since.
+    #[derive(Deserialize)]
+    struct Rule {
+        schema: String,
+        #[serde(default)]
+        stall_rule: Option<u32>,
+    }
+    std::fs::read_to_string(dir.join(RESUME))
+        .ok()
+        .and_then(|t| serde_json::from_str::<Rule>(&t).ok())
+        .is_some_and(|p| p.schema == RESUME_SCHEMA && p.stall_rule.is_none())
 }
 
 /// `<out>/resume.json`, read and of this gains's schema; `None` where there is none.

@@ -84,6 +84,9 @@ impl Delay {
     }
 }
 
+/// A `follow_cos` that turns the stall's following rule off (the rule before 2026-12-22).
+pub const FOLLOW_OFF: f32 = 2.0;
+
 /// Every parameter of a simulated operator.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct SimParams {
@@ -342,10 +345,10 @@ impl SimOperator {
 
     /// The cue this frame gives, if any (updates the progress and deviation trackers).
     fn cue(&mut self, f: &Frame) -> Option<Cue> {
-        // The motion that led here against what the expert wanted there: `None` unless both
-        // move (the expert by more than 0.3 of full scale).
+        // The motion that led here against what the expert wanted there, as (cosine, speed
+        // ratio): `None` unless both move (the expert by more than 0.3 of full scale).
         let n = self.n_trans();
-        let cos = self.has_prev.then(|| {
+        let agreement = self.has_prev.then(|| {
             let (mut dot, mut na, mut ne) = (0.0f32, 0.0f32, 0.0f32);
             for i in 0..n {
                 dot += f.applied[i] * self.prev_expert[i];
@@ -355,10 +358,11 @@ impl SimOperator {
             let (na, ne) = (na.sqrt(), ne.sqrt());
             (ne > 0.3 && na > 1e-3).then(|| (dot / (na * ne), na / ne))
         });
-        let cos = cos.flatten();
+        let agreement = agreement.flatten();
         let level = self.level(f);
         // Following: heading where the expert heads, at a third of its speed or more.
-        let following = cos.is_some_and(|(c, speed)| c >= self.p.follow_cos && speed >= 1.0 / 3.0);
+        let following =
+            agreement.is_some_and(|(cos, speed)| cos >= self.p.follow_cos && speed >= 1.0 / 3.0);
         if level > self.best + self.p.progress_eps {
             self.best = level;
             self.since_best = 0;
@@ -366,7 +370,7 @@ impl SimOperator {
             self.since_best += 1;
         }
         if self.has_prev && self.p.deviation_steps > 0 {
-            if cos.is_some_and(|(c, _)| c < self.p.deviation_cos) {
+            if agreement.is_some_and(|(cos, _)| cos < self.p.deviation_cos) {
                 self.deviating += 1;
             } else {
                 self.deviating = 0;
@@ -453,7 +457,7 @@ impl Operator for SimOperator {
     fn wants_expert(&self) -> bool {
         // The deviation cue and the stall's following rule compare the applied motion with
         // the expert's.
-        self.p.deviation_steps > 0 || self.p.follow_cos <= 1.0
+        self.p.deviation_steps > 0 || self.p.follow_cos < FOLLOW_OFF
     }
 
     fn cause(&self) -> &'static str {
@@ -656,7 +660,7 @@ mod tests {
         // Without the following rule the travel between boxes, and to the rope's next
         // grip, is a stall (75 % and 66 % of the expert's steps held when measured).
         let mut old = Preset::Ideal.params();
-        old.follow_cos = 2.0;
+        old.follow_cos = FOLLOW_OFF;
         for task in [TaskId::ArrangeBoxes, TaskId::StraightenRope] {
             let share = expert_taken_over(task, old, 3);
             assert!(
